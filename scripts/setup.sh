@@ -7,7 +7,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.venv
-APT_PACKAGES="python3-petsc4py python3-slepc4py python3-mpi4py python3-venv openmpi-bin"
+# libopenblas0-pthread: without it PETSc and MUMPS run on the netlib reference BLAS (5-10x slower).
+APT_PACKAGES="python3-petsc4py python3-slepc4py python3-mpi4py python3-venv openmpi-bin libopenblas0-pthread"
 
 find_dir() {  # newest real-scalar PETSc/SLEPc build under /usr/lib/{petsc,slepc}dir
   ls -d "$1"/*/x86_64-linux-gnu-real 2>/dev/null | sort -V | tail -n 1
@@ -17,6 +18,7 @@ bindings_ok() {
   local petsc slepc
   petsc=$(find_dir /usr/lib/petscdir); slepc=$(find_dir /usr/lib/slepcdir)
   [ -n "$petsc" ] && [ -n "$slepc" ] && command -v mpiexec >/dev/null &&
+    dpkg -s libopenblas0-pthread >/dev/null 2>&1 &&
     PETSC_DIR="$petsc" SLEPC_DIR="$slepc" /usr/bin/python3 -c "import petsc4py, slepc4py, mpi4py, venv" 2>/dev/null
 }
 

@@ -1,0 +1,278 @@
+"""Exact multilevel coarsening (Silling): nested node sets, solution operators S^m, K^m and C^m.
+
+Level 0 is the finest. Going from level m-1 to level m, the DOFs c of the retained nodes are
+kept and the DOFs f of the excluded nodes "float" (static condensation):
+
+    S^m = [I; -K_ff^-1 K_fc]          u^{m-1} = S^m u^m
+    K^m = K_cc - K_cf K_ff^-1 K_fc    (the Schur complement; equals S^mT K^{m-1} S^m)
+    C^m(x, q) = -K^m_xq / (V^m_x V^m_q)   (3x3, 2x2 or 1x1 block: the coarsened micromodulus)
+
+Forces on retained DOFs are the same at every level. Schur complements compose (the quotient
+property), so K^m can be computed either level by level (route "level": a dense Schur complement of
+K^{m-1}) or straight from the sparse K^0 (route "direct": one MUMPS factorization of K^0 with
+the level-m DOFs as its Schur block). Both agree to round-off (tests/test_coarsen.py).
+
+Node selection: for a body on a regular lattice, level m keeps the nodes whose lattice index is
+a multiple of 2^m along every axis (1/2^d of the nodes of level m-1); for other bodies, one node
+per cell of a grid of cell size 2^m h (the node nearest the cell centre, ties to the lower index).
+Nodes listed in `keep` survive every level. Level-m volumes: each excluded node gives its volume
+to its nearest retained node (ties to the lower index), so total volume is conserved.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from .body import Body, Region, select
+from .errors import InputError
+from .schur import Factor, schur
+
+log = logging.getLogger(__name__)
+ROUTES = ("direct", "level")
+
+
+@dataclasses.dataclass(eq=False)
+class Level:
+    """One level of a hierarchy.
+
+    index    m (0 = finest)
+    nodes    (n_m,) indices of this level's nodes into level 0, increasing
+    volumes  (n_m,) level-m volumes
+    K        level-m stiffness: scipy CSR at level 0, dense ndarray above
+    dof      DOFs per node
+    seconds  time to build this level
+    """
+
+    index: int
+    nodes: np.ndarray
+    volumes: np.ndarray
+    K: sp.csr_matrix | np.ndarray
+    dof: int
+    seconds: float = 0.0
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.nodes)
+
+    @property
+    def n_dofs(self) -> int:
+        return self.n_nodes * self.dof
+
+    @property
+    def nonzeros(self) -> int:
+        return int(self.K.nnz) if sp.issparse(self.K) else int(np.count_nonzero(self.K))
+
+    @property
+    def memory_bytes(self) -> int:
+        if sp.issparse(self.K):
+            return int(self.K.data.nbytes + self.K.indices.nbytes + self.K.indptr.nbytes)
+        return int(self.K.nbytes)
+
+    def dofs(self, local_nodes: np.ndarray | None = None) -> np.ndarray:
+        """DOF indices (interleaved) of the given local node positions (all by default)."""
+        local = np.arange(self.n_nodes) if local_nodes is None else np.asarray(local_nodes)
+        return (self.dof * local[:, None] + np.arange(self.dof)).ravel()
+
+    def local(self, level0_nodes: np.ndarray) -> np.ndarray:
+        """Positions in this level of level-0 node indices (all of which must be on this level)."""
+        level0_nodes = np.asarray(level0_nodes)
+        pos = np.searchsorted(self.nodes, level0_nodes)
+        pos = np.minimum(pos, self.n_nodes - 1)
+        if np.any(self.nodes[pos] != level0_nodes):
+            missing = level0_nodes[self.nodes[pos] != level0_nodes]
+            raise InputError(f"level {self.index} does not hold level-0 nodes {missing[:10].tolist()}; "
+                             f"list them in the coarsening 'keep' set to keep them on every level")
+        return pos
+
+    def micromodulus(self, x: int, q: np.ndarray | None = None) -> np.ndarray:
+        """C^m(x, q) = -K^m_xq / (V_x V_q) for local node x and local nodes q: (n_q, dof, dof)."""
+        q = np.arange(self.n_nodes) if q is None else np.atleast_1d(q)
+        rows, cols = self.dofs([x]), self.dofs(q)
+        block = self.K[rows][:, cols]
+        block = block.toarray() if sp.issparse(block) else np.asarray(block)
+        block = block.reshape(self.dof, len(q), self.dof).transpose(1, 0, 2)
+        return -block / (self.volumes[x] * self.volumes[q])[:, None, None]
+
+
+class Hierarchy:
+    """Levels of an exact coarsening, ``levels[0]`` the finest (PyAMG style).
+
+    Explicit solution operators S^m are formed only when asked for (`solution_operator`);
+    refinement (`refine`) solves with the excluded block instead.
+    """
+
+    def __init__(self, body: Body, levels: list[Level], route: str):
+        self.body = body
+        self.levels = levels
+        self.route = route
+        self._factors: dict = {}
+
+    def __len__(self) -> int:
+        return len(self.levels)
+
+    def __getitem__(self, m: int) -> Level:
+        return self.levels[m]
+
+    def summary(self) -> str:
+        n0 = self.levels[0].n_dofs
+        lines = [f"Hierarchy ({len(self.levels)} levels, route '{self.route}'):",
+                 f"{'level':>5} {'nodes':>8} {'DOFs':>8} {'nonzeros':>12} {'fill':>8} {'build s':>9} {'memory MB':>10}"]
+        for lev in self.levels:
+            fill = lev.nonzeros / float(lev.n_dofs) ** 2
+            lines.append(f"{lev.index:>5} {lev.n_nodes:>8} {lev.n_dofs:>8} {lev.nonzeros:>12} {fill:>8.4f} "
+                         f"{lev.seconds:>9.3f} {lev.memory_bytes / 2**20:>10.2f}")
+        lines.append(f"operator complexity (sum of nonzeros / level-0 nonzeros): "
+                     f"{sum(l.nonzeros for l in self.levels) / self.levels[0].nonzeros:.2f}; level-0 DOFs {n0}")
+        return "\n".join(lines)
+
+    __repr__ = summary
+
+    def _split(self, fine: int, coarse: int):
+        """(retained DOFs, excluded DOFs) of level `coarse` inside level `fine`."""
+        lf, lc = self.levels[fine], self.levels[coarse]
+        kept = lf.dofs(lf.local(lc.nodes))
+        free = np.setdiff1d(np.arange(lf.n_dofs), kept)
+        return kept, free
+
+    def _factor(self, fine: int, coarse: int, free: np.ndarray) -> Factor:
+        key = (fine, coarse)
+        if key not in self._factors:
+            K = self.levels[fine].K
+            self._factors[key] = Factor(K[free][:, free] if sp.issparse(K) else K[np.ix_(free, free)])
+        return self._factors[key]
+
+    def solution_operator(self, m: int, fine: int | None = None) -> np.ndarray:
+        """Dense S mapping level-m DOFs to level-`fine` DOFs (default m-1): u^fine = S u^m."""
+        fine = m - 1 if fine is None else fine
+        if not 0 <= fine < m < len(self.levels):
+            raise InputError(f"solution_operator needs 0 <= fine < m < {len(self.levels)}, got fine={fine}, m={m}")
+        kept, free = self._split(fine, m)
+        K = self.levels[fine].K
+        K_fc = K[free][:, kept].toarray() if sp.issparse(K) else K[np.ix_(free, kept)]
+        S = np.zeros((self.levels[fine].n_dofs, len(kept)))
+        S[kept] = np.eye(len(kept))
+        S[free] = -self._factor(fine, m, free).solve(K_fc)
+        return S
+
+    def refine(self, u: np.ndarray, m: int, to: int = 0, region: Region | None = None,
+               buffer: float | None = None) -> np.ndarray:
+        """Displacements on level `to` (< m) reconstructed from a level-m solution u (n_m, dof).
+
+        Whole body: u_f = -K_ff^-1 K_fc u_c with the level-`to` operator (exact). With a `region`,
+        only the excluded nodes within `buffer` (default `region_buffer`) of the region are solved
+        for, the others held at zero: the cost follows the region, and the error decays
+        exponentially with the buffer width (tests/test_coarsen.py measures it).
+        Nodes outside the region and buffer are returned as NaN.
+        """
+        lc, lf = self.levels[m], self.levels[to]
+        u = np.asarray(u, dtype=float).reshape(lc.n_nodes, lc.dof)
+        kept, free = self._split(to, m)
+        out = np.full(lf.n_dofs, np.nan)
+        out[kept] = u.ravel()
+        K = lf.K
+        if region is None:
+            K_fc = K[free][:, kept] if sp.issparse(K) else K[np.ix_(free, kept)]
+            out[free] = -self._factor(to, m, free).solve(K_fc @ u.ravel())
+            return out.reshape(lf.n_nodes, lf.dof)
+        points = self.body.points[lf.nodes]
+        width = region_buffer(self.body, m) if buffer is None else buffer
+        inside = select(points, region)
+        if not inside.any():
+            raise InputError("refine: the region holds no node of the target level")
+        near = cKDTree(points[inside]).query(points, distance_upper_bound=width)[0] <= width
+        local_free = free[near[free // lf.dof]]
+        K_fc = K[local_free][:, kept] if sp.issparse(K) else K[np.ix_(local_free, kept)]
+        K_ff = K[local_free][:, local_free] if sp.issparse(K) else K[np.ix_(local_free, local_free)]
+        out[local_free] = -Factor(K_ff).solve(K_fc @ u.ravel())
+        out = out.reshape(lf.n_nodes, lf.dof)
+        out[~near] = np.nan
+        return out
+
+
+def region_buffer(body: Body, m: int) -> float:
+    """Default buffer of a regional refinement from level m: 6 level-m node spacings."""
+    return 6.0 * body.h * 2**m
+
+
+def lattice_index(body: Body) -> np.ndarray | None:
+    """Integer lattice coordinates of the nodes, or None if the body is not on a regular lattice."""
+    h = body.h
+    index = (body.points - body.points.min(axis=0)) / h
+    rounded = np.rint(index)
+    if np.abs(index - rounded).max() > 1e-6:
+        return None
+    return rounded.astype(np.int64)
+
+
+def select_retained(body: Body, previous: np.ndarray, m: int, keep: np.ndarray,
+                    lattice: np.ndarray | None) -> np.ndarray:
+    """Level-0 indices of the nodes of level m, chosen among those of level m-1 (`previous`)."""
+    if lattice is not None:
+        chosen = np.all(lattice[previous] % 2**m == 0, axis=1)
+    else:
+        points = body.points[previous]
+        cell_size = body.h * 2**m
+        cell = np.floor((points - body.points.min(axis=0)) / cell_size).astype(np.int64)
+        centre = body.points.min(axis=0) + (cell + 0.5) * cell_size
+        distance = np.linalg.norm(points - centre, axis=1)
+        order = np.lexsort((previous, distance, *cell.T[::-1]))
+        sorted_cells = cell[order]
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = np.any(sorted_cells[1:] != sorted_cells[:-1], axis=1)
+        chosen = np.zeros(len(previous), dtype=bool)
+        chosen[order[first]] = True
+    chosen |= np.isin(previous, keep)
+    return previous[chosen]
+
+
+def aggregate_volumes(points_fine: np.ndarray, volumes_fine: np.ndarray, fine_nodes: np.ndarray,
+                      coarse_nodes: np.ndarray) -> np.ndarray:
+    """Each fine node's volume goes to its nearest coarse node; ties go to the lower node index."""
+    coarse_pos = np.searchsorted(fine_nodes, coarse_nodes)
+    tree = cKDTree(points_fine[coarse_pos])
+    k = min(8, len(coarse_nodes))
+    dist, idx = tree.query(points_fine, k=k)
+    dist, idx = dist.reshape(len(points_fine), k), idx.reshape(len(points_fine), k)
+    tied = dist <= dist[:, :1] * (1 + 1e-9) + 1e-300
+    candidates = np.where(tied, coarse_nodes[idx], np.iinfo(np.int64).max)
+    owner = np.argmin(candidates, axis=1)
+    target = idx[np.arange(len(points_fine)), owner]
+    return np.bincount(target, weights=volumes_fine, minlength=len(coarse_nodes))
+
+
+def coarsen(body: Body, K0: sp.spmatrix, dof: int, levels: int, keep: Sequence[int] | np.ndarray = (),
+            route: str = "direct") -> Hierarchy:
+    """Build levels 0..`levels` from the level-0 stiffness K0 (scipy sparse, as assembled)."""
+    if route not in ROUTES:
+        raise InputError(f"coarsening route {route!r} is unknown; use one of {list(ROUTES)}")
+    if not isinstance(levels, (int, np.integer)) or levels < 0:
+        raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}")
+    if K0.shape != (body.n_nodes * dof, body.n_nodes * dof):
+        raise InputError(f"K0 has shape {K0.shape}; a body of {body.n_nodes} nodes with {dof} DOFs "
+                         f"per node needs {(body.n_nodes * dof,) * 2}")
+    keep = np.unique(np.asarray(keep, dtype=np.int64))
+    lattice = lattice_index(body)
+    K0 = sp.csr_matrix(K0)
+    hierarchy = [Level(0, np.arange(body.n_nodes), body.volumes.copy(), K0, dof)]
+    for m in range(1, levels + 1):
+        t0 = time.perf_counter()
+        below = hierarchy[-1]
+        nodes = select_retained(body, below.nodes, m, keep, lattice)
+        if len(nodes) == below.n_nodes or len(nodes) < 2:
+            raise InputError(f"the body gives at most {m - 1} coarsening levels (level {m} would have "
+                             f"{len(nodes)} of {below.n_nodes} nodes); ask for fewer levels")
+        volumes = aggregate_volumes(body.points[below.nodes], below.volumes, below.nodes, nodes)
+        if route == "direct":
+            K = schur(K0, hierarchy[0].dofs(nodes))
+        else:
+            K = schur(below.K, below.dofs(below.local(nodes)))
+        hierarchy.append(Level(m, nodes, volumes, K, dof, time.perf_counter() - t0))
+        log.info("level %d: %d nodes, %d DOFs, %.3f s", m, len(nodes), len(nodes) * dof,
+                 hierarchy[-1].seconds)
+    return Hierarchy(body, hierarchy, route)

@@ -1,0 +1,167 @@
+"""Static boundary value problems on any level of a hierarchy, solved with PETSc KSP.
+
+Boundary conditions are defined once on level-0 node sets and applied at whatever level is
+solved; their nodes must survive every level (pass `Problem.nodes_to_keep()` to `coarsen`).
+
+* `Displacement(name, nodes, values)`: prescribed components (None leaves one free).
+* `Force(name, nodes, total=...)`: a total force spread over the set by level-0 volume, or
+  `Force(name, nodes, density=...)`: a body-force density b (force per volume).
+
+The discrete equilibrium is K u = f with f_i = V_i b_i (level-0 volumes): the load vector is the
+same at every level, so the forces on retained nodes are invariant. The force that a boundary
+condition applies to the body is its reaction sum_{i in set} (K u - f)_i for a displacement
+set (a bar stretched at its right end reports a positive x-force there) and the applied total
+for a force set.
+
+Solves use a KSP under the options prefix "solve_" (default: preonly + Cholesky, MUMPS); any
+-solve_ksp_* / -solve_pc_* option on the command line wins. Under MPI each rank owns a
+contiguous block of nodes (petsc.node_range); every rank gets the whole solution back.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+
+from .coarsen import Level
+from .errors import InputError
+
+
+@dataclasses.dataclass(frozen=True)
+class Displacement:
+    name: str
+    nodes: np.ndarray
+    values: Sequence[float | None]
+
+
+@dataclasses.dataclass(frozen=True)
+class Force:
+    name: str
+    nodes: np.ndarray
+    total: Sequence[float] | None = None
+    density: Sequence[float] | None = None
+
+    def __post_init__(self):
+        if (self.total is None) == (self.density is None):
+            raise InputError(f"Force {self.name!r}: give exactly one of total or density")
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """A set of boundary conditions on level-0 nodes (volumes are level-0 volumes)."""
+
+    conditions: Sequence[Displacement | Force]
+    volumes0: np.ndarray
+    dof: int
+
+    def __post_init__(self):
+        names = [c.name for c in self.conditions]
+        if len(set(names)) != len(names):
+            raise InputError(f"boundary condition names must be unique, got {names}")
+        for c in self.conditions:
+            if len(np.atleast_1d(c.nodes)) == 0:
+                raise InputError(f"boundary condition {c.name!r} selects no node")
+            vec = c.values if isinstance(c, Displacement) else (c.total if c.total is not None else c.density)
+            if len(vec) != self.dof:
+                raise InputError(f"boundary condition {c.name!r} has {len(vec)} components; the body has "
+                                 f"{self.dof} DOFs per node")
+
+    def nodes_to_keep(self) -> np.ndarray:
+        return np.unique(np.concatenate([np.atleast_1d(c.nodes) for c in self.conditions]))
+
+    def load(self, level: Level) -> np.ndarray:
+        """Load vector f of the level (n_dofs,)."""
+        f = np.zeros((level.n_nodes, self.dof))
+        for c in self.conditions:
+            if isinstance(c, Force):
+                nodes = np.atleast_1d(c.nodes)
+                v = self.volumes0[nodes]
+                b = np.asarray(c.total, float) / v.sum() if c.total is not None else np.asarray(c.density, float)
+                np.add.at(f, level.local(nodes), v[:, None] * b[None, :])
+        return f.ravel()
+
+    def constraints(self, level: Level) -> tuple[np.ndarray, np.ndarray]:
+        """(constrained DOFs, their values) of the level."""
+        dofs, values = [], []
+        for c in self.conditions:
+            if isinstance(c, Displacement):
+                local = level.local(np.atleast_1d(c.nodes))
+                for a, value in enumerate(c.values):
+                    if value is not None:
+                        dofs.append(self.dof * local + a)
+                        values.append(np.full(len(local), float(value)))
+        if not dofs:
+            return np.zeros(0, dtype=np.int64), np.zeros(0)
+        dofs, values = np.concatenate(dofs), np.concatenate(values)
+        order = np.argsort(dofs, kind="stable")
+        dofs, values = dofs[order], values[order]
+        first = np.ones(len(dofs), dtype=bool)
+        first[1:] = dofs[1:] != dofs[:-1]
+        clash = ~first & (values != np.roll(values, 1))
+        if clash.any():
+            raise InputError(f"two displacement conditions prescribe different values at DOF {dofs[clash][0]}")
+        return dofs[first], values[first]
+
+
+@dataclasses.dataclass
+class Solution:
+    level: int
+    u: np.ndarray                # (n_m, dof)
+    forces: dict[str, np.ndarray]  # per condition: the force it applies to the body
+    seconds: float
+    iterations: int
+
+
+def _local_rows(K, first: int, stop: int) -> sp.csr_matrix:
+    return sp.csr_matrix(K[first:stop]) if not sp.issparse(K) else sp.csr_matrix(K)[first:stop]
+
+
+def solve(level: Level, problem: Problem, comm=None, prefix: str = "solve_") -> Solution:
+    """Solve K^m u = f with the problem's constraints on one level (distributed under MPI)."""
+    from petsc4py import PETSc
+
+    from . import petsc as pp
+
+    comm = comm or PETSc.COMM_WORLD
+    t0 = time.perf_counter()
+    first, stop = pp.node_range(level.n_nodes, comm)
+    A = pp.matrix_from_rows(_local_rows(level.K, first * level.dof, stop * level.dof), level.n_dofs,
+                            level.dof, comm)
+    A.setOption(PETSc.Mat.Option.SPD, True)
+    f = problem.load(level)
+    fixed, values = problem.constraints(level)
+    x_full = np.zeros(level.n_dofs)
+    x_full[fixed] = values
+    b, x = pp.vector(A, f), pp.vector(A, x_full)
+    lo, hi = A.getOwnershipRange()
+    own = fixed[(fixed >= lo) & (fixed < hi)]
+    A.zeroRowsColumns(own.astype(PETSc.IntType), diag=1.0, x=x, b=b)
+    ksp = PETSc.KSP().create(comm)
+    ksp.setOptionsPrefix(prefix)
+    ksp.setOperators(A)
+    ksp.setType("preonly")
+    pc = ksp.getPC()
+    pc.setType("cholesky")
+    pc.setFactorSolverType("mumps")
+    ksp.setFromOptions()
+    ksp.solve(b, x)
+    reason = ksp.getConvergedReason()
+    if reason < 0:
+        raise RuntimeError(f"level {level.index} solve did not converge: KSP reason {reason} after "
+                           f"{ksp.getIterationNumber()} iterations (options prefix -{prefix})")
+    u = pp.gather_vector(x)
+    iterations = ksp.getIterationNumber()
+    ksp.destroy()
+    A.destroy()
+    residual = level.K @ u - f
+    forces = {}
+    for c in problem.conditions:
+        local = level.local(np.atleast_1d(c.nodes))
+        if isinstance(c, Displacement):
+            forces[c.name] = residual.reshape(-1, level.dof)[local].sum(axis=0)
+        else:
+            forces[c.name] = f.reshape(-1, level.dof)[local].sum(axis=0)
+    return Solution(level.index, u.reshape(level.n_nodes, level.dof), forces, time.perf_counter() - t0, iterations)
