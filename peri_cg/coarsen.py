@@ -160,44 +160,56 @@ class Hierarchy:
         S[free] = -self._factor(fine, m, free).solve(K_fc)
         return S
 
-    def refine(self, u: np.ndarray, m: int, to: int = 0, region: Region | None = None,
-               buffer: float | None = None) -> np.ndarray:
+    def regional_operator(self, m: int, to: int, region: Region) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of the solution operator S (level m -> level `to`) for the nodes in `region`.
+
+        Returns (local node positions on level `to`, S_R of shape (n_R dof, n_m dof)). Since K_ff
+        is symmetric, the rows of K_ff^-1 for the region's excluded DOFs are n_R dof solves with
+        the cached factorization: the cost follows the region, and S_R is exact. Cached per call
+        site by the caller; applying it to a coarse solution is one small matrix-vector product.
+        """
+        lf = self.levels[to]
+        inside = np.flatnonzero(select(self.body.points[lf.nodes], region))
+        if len(inside) == 0:
+            raise InputError("refine: the region holds no node of the target level")
+        kept, free = self._split(to, m)
+        region_dofs = lf.dofs(inside)
+        rows_free = np.flatnonzero(np.isin(free, region_dofs))      # positions within `free`
+        rows_kept = np.flatnonzero(np.isin(kept, region_dofs))      # positions within `kept`
+        unit = np.zeros((len(free), len(rows_free)))
+        unit[rows_free, np.arange(len(rows_free))] = 1.0
+        Y = self._factor(to, m, free).solve(unit)                    # columns of K_ff^-1
+        K = lf.K
+        K_fc = K[free][:, kept] if sp.issparse(K) else K[np.ix_(free, kept)]
+        S_R = np.zeros((len(region_dofs), len(kept)))
+        position = {dof: i for i, dof in enumerate(region_dofs)}
+        S_R[[position[d] for d in free[rows_free]]] = -np.asarray((K_fc.T @ Y).T)
+        S_R[[position[d] for d in kept[rows_kept]], rows_kept] = 1.0
+        return inside, S_R
+
+    def refine(self, u: np.ndarray, m: int, to: int = 0, region: Region | None = None) -> np.ndarray:
         """Displacements on level `to` (< m) reconstructed from a level-m solution u (n_m, dof).
 
-        Whole body: u_f = -K_ff^-1 K_fc u_c with the level-`to` operator (exact). With a `region`,
-        only the excluded nodes within `buffer` (default `region_buffer`) of the region are solved
-        for, the others held at zero: the cost follows the region, and the error decays
-        exponentially with the buffer width (tests/test_coarsen.py measures it).
-        Nodes outside the region and buffer are returned as NaN.
+        Whole body: u_f = -K_ff^-1 K_fc u_c with the level-`to` operator (one solve). In a region:
+        the region's rows of the solution operator (`regional_operator`), exact as well; the other
+        nodes are NaN. (Truncating the solve to a patch around the region is not exact: the
+        excluded block's inverse decays only about 10x per 0.6 length units on the composite bar,
+        so a patch would have to span most of the body to reach round-off.)
         """
         lc, lf = self.levels[m], self.levels[to]
         u = np.asarray(u, dtype=float).reshape(lc.n_nodes, lc.dof)
+        if region is not None:
+            inside, S_R = self.regional_operator(m, to, region)
+            out = np.full((lf.n_nodes, lf.dof), np.nan)
+            out[inside] = (S_R @ u.ravel()).reshape(len(inside), lf.dof)
+            return out
         kept, free = self._split(to, m)
-        out = np.full(lf.n_dofs, np.nan)
+        out = np.empty(lf.n_dofs)
         out[kept] = u.ravel()
         K = lf.K
-        if region is None:
-            K_fc = K[free][:, kept] if sp.issparse(K) else K[np.ix_(free, kept)]
-            out[free] = -self._factor(to, m, free).solve(K_fc @ u.ravel())
-            return out.reshape(lf.n_nodes, lf.dof)
-        points = self.body.points[lf.nodes]
-        width = region_buffer(self.body, m) if buffer is None else buffer
-        inside = select(points, region)
-        if not inside.any():
-            raise InputError("refine: the region holds no node of the target level")
-        near = cKDTree(points[inside]).query(points, distance_upper_bound=width)[0] <= width
-        local_free = free[near[free // lf.dof]]
-        K_fc = K[local_free][:, kept] if sp.issparse(K) else K[np.ix_(local_free, kept)]
-        K_ff = K[local_free][:, local_free] if sp.issparse(K) else K[np.ix_(local_free, local_free)]
-        out[local_free] = -Factor(K_ff).solve(K_fc @ u.ravel())
-        out = out.reshape(lf.n_nodes, lf.dof)
-        out[~near] = np.nan
-        return out
-
-
-def region_buffer(body: Body, m: int) -> float:
-    """Default buffer of a regional refinement from level m: 6 level-m node spacings."""
-    return 6.0 * body.h * 2**m
+        K_fc = K[free][:, kept] if sp.issparse(K) else K[np.ix_(free, kept)]
+        out[free] = -self._factor(to, m, free).solve(K_fc @ u.ravel())
+        return out.reshape(lf.n_nodes, lf.dof)
 
 
 def lattice_index(body: Body) -> np.ndarray | None:

@@ -13,8 +13,9 @@ condition applies to the body is its reaction sum_{i in set} (K u - f)_i for a d
 set (a bar stretched at its right end reports a positive x-force there) and the applied total
 for a force set.
 
-Solves use a KSP under the options prefix "solve_" (default: preonly + Cholesky, MUMPS); any
--solve_ksp_* / -solve_pc_* option on the command line wins. Under MPI each rank owns a
+Solves use a KSP under the options prefix "solve_" (default: preonly + Cholesky: MUMPS at level
+0, LAPACK/ScaLAPACK on the dense coarse levels); any -solve_ksp_* / -solve_pc_* option on the
+command line wins. Under MPI each rank owns a
 contiguous block of nodes (petsc.node_range); every rank gets the whole solution back.
 """
 from __future__ import annotations
@@ -115,44 +116,106 @@ class Solution:
     iterations: int
 
 
-def _local_rows(K, first: int, stop: int) -> sp.csr_matrix:
-    return sp.csr_matrix(K[first:stop]) if not sp.issparse(K) else sp.csr_matrix(K)[first:stop]
-
-
-def solve(level: Level, problem: Problem, comm=None, prefix: str = "solve_") -> Solution:
-    """Solve K^m u = f with the problem's constraints on one level (distributed under MPI)."""
+def _sparse_system(K, f, fixed, values, n_dofs, dof, comm):
+    """Level 0: distributed AIJ with the constraints applied in place (block size kept)."""
     from petsc4py import PETSc
 
     from . import petsc as pp
 
-    comm = comm or PETSc.COMM_WORLD
-    t0 = time.perf_counter()
-    first, stop = pp.node_range(level.n_nodes, comm)
-    A = pp.matrix_from_rows(_local_rows(level.K, first * level.dof, stop * level.dof), level.n_dofs,
-                            level.dof, comm)
+    first, stop = pp.node_range(n_dofs // dof, comm)
+    A = pp.matrix_from_rows(sp.csr_matrix(K)[first * dof:stop * dof], n_dofs, dof, comm)
     A.setOption(PETSc.Mat.Option.SPD, True)
-    f = problem.load(level)
-    fixed, values = problem.constraints(level)
-    x_full = np.zeros(level.n_dofs)
+    x_full = np.zeros(n_dofs)
     x_full[fixed] = values
     b, x = pp.vector(A, f), pp.vector(A, x_full)
     lo, hi = A.getOwnershipRange()
     own = fixed[(fixed >= lo) & (fixed < hi)]
     A.zeroRowsColumns(own.astype(PETSc.IntType), diag=1.0, x=x, b=b)
+    return A, b, x, "mumps", lambda x_vec: pp.gather_vector(x_vec)
+
+
+def _dense_system(K, f, fixed, values, n_dofs, comm):
+    """Coarse levels: the dense free-free block; LAPACK on one rank, ScaLAPACK on several.
+
+    The block is scaled symmetrically to unit diagonal first (D^-1/2 K D^-1/2): Cholesky without
+    pivoting then loses far less to round-off on high-contrast levels.
+    """
+    from petsc4py import PETSc
+
+    from . import petsc as pp
+
+    free = np.setdiff1d(np.arange(n_dofs), fixed)
+    scale = 1.0 / np.sqrt(np.diag(K)[free])
+    rhs = scale * (f[free] - K[np.ix_(free, fixed)] @ values)
+    first, stop = pp.node_range(len(free), comm)
+    local = np.asfortranarray(scale[first:stop, None] * K[free[first:stop]][:, free] * scale[None, :])
+    A = PETSc.Mat().createDense(((stop - first, len(free)), (stop - first, len(free))), array=local, comm=comm)
+    A.assemble()
+    solver = "petsc"
+    if comm.getSize() > 1:
+        A = A.convert("scalapack", out=PETSc.Mat())
+        solver = "scalapack"
+    else:
+        A.setOption(PETSc.Mat.Option.SPD, True)
+    b, x = A.createVecLeft(), A.createVecRight()
+    lo, hi = b.getOwnershipRange()
+    b.setArray(rhs[lo:hi])
+
+    def full(x_vec):
+        u = np.empty(n_dofs)
+        u[fixed] = values
+        u[free] = scale * pp.gather_vector(x_vec)
+        return u
+
+    return A, b, x, solver, full
+
+
+def _check_converged(ksp, index: int, prefix: str):
+    reason = ksp.getConvergedReason()
+    if reason < 0:
+        raise RuntimeError(f"level {index} solve did not converge: KSP reason {reason} after "
+                           f"{ksp.getIterationNumber()} iterations (options prefix -{prefix})")
+
+
+def solve(level: Level, problem: Problem, comm=None, prefix: str = "solve_",
+          refinement_steps: int = 1) -> Solution:
+    """Solve K^m u = f with the problem's constraints on one level (distributed under MPI).
+
+    Level 0 (sparse): AIJ with block size, Cholesky by MUMPS. Dense coarse levels: the free-free
+    block as a dense matrix, Cholesky by LAPACK (one rank) or ScaLAPACK (several). Options under
+    `prefix` win over these defaults. `refinement_steps` of iterative refinement follow the solve
+    (in working precision; on the composite bar it cut the level-0 vs level-1 difference of a
+    load-driven solve from 2.5e-11 to 4.7e-12).
+    """
+    from petsc4py import PETSc
+
+    comm = comm or PETSc.COMM_WORLD
+    t0 = time.perf_counter()
+    f = problem.load(level)
+    fixed, values = problem.constraints(level)
+    if sp.issparse(level.K):
+        A, b, x, solver, gather = _sparse_system(level.K, f, fixed, values, level.n_dofs, level.dof, comm)
+    else:
+        A, b, x, solver, gather = _dense_system(level.K, f, fixed, values, level.n_dofs, comm)
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)
     ksp.setType("preonly")
     pc = ksp.getPC()
     pc.setType("cholesky")
-    pc.setFactorSolverType("mumps")
+    pc.setFactorSolverType(solver)
     ksp.setFromOptions()
     ksp.solve(b, x)
-    reason = ksp.getConvergedReason()
-    if reason < 0:
-        raise RuntimeError(f"level {level.index} solve did not converge: KSP reason {reason} after "
-                           f"{ksp.getIterationNumber()} iterations (options prefix -{prefix})")
-    u = pp.gather_vector(x)
+    _check_converged(ksp, level.index, prefix)
+    # Iterative refinement reuses the factorization: x += A^-1 (b - A x).
+    residual, correction = b.duplicate(), x.duplicate()
+    for _ in range(refinement_steps):
+        A.mult(x, residual)
+        residual.aypx(-1.0, b)
+        ksp.solve(residual, correction)
+        _check_converged(ksp, level.index, prefix)
+        x.axpy(1.0, correction)
+    u = gather(x)
     iterations = ksp.getIterationNumber()
     ksp.destroy()
     A.destroy()

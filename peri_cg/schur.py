@@ -113,16 +113,33 @@ def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor
     return 0.5 * (S + S.T)
 
 
+# A Cholesky pivot below this fraction of its own diagonal entry marks a null pivot: the pivot of a
+# rigid mode is round-off (~1e-16 of the diagonal), of a genuine weak link O(1e-2) or larger.
+NULL_PIVOT = 1e-11
+
+
+def cholesky(K_ff: np.ndarray, what: str = "K_ff"):
+    """LAPACK Cholesky factor of dense SPD K_ff; SingularBlock on a failed or null pivot."""
+    try:
+        factor = la.cho_factor(K_ff, lower=True, check_finite=False)
+    except la.LinAlgError:
+        factor = None
+    if factor is not None:
+        pivots = np.diag(factor[0]) ** 2 / np.diag(K_ff)
+        n_null = int(np.count_nonzero(pivots < NULL_PIVOT))
+    if factor is None or n_null:
+        raise SingularBlock(f"{what} ({K_ff.shape[0]} excluded DOFs) is singular"
+                            + (f" ({n_null} null pivot(s))" if factor is not None else "")
+                            + ": a piece of the body is not held by any retained node")
+    return factor
+
+
 def dense_schur(K: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """Dense Schur complement of dense symmetric K onto `keep` (LAPACK Cholesky of K_ff)."""
     K = np.asarray(K)
     free = np.setdiff1d(np.arange(K.shape[0]), keep)
     K_ff, K_fc = K[np.ix_(free, free)], K[np.ix_(free, keep)]
-    try:
-        factor = la.cho_factor(K_ff, lower=True, check_finite=False)
-    except la.LinAlgError:
-        raise SingularBlock(f"K_ff ({len(free)} excluded DOFs) is not positive definite: a piece of the "
-                            f"body is not held by any retained node") from None
+    factor = cholesky(K_ff)
     S = K[np.ix_(keep, keep)] - K_fc.T @ la.cho_solve(factor, K_fc, check_finite=False)
     return 0.5 * (S + S.T)
 
@@ -166,11 +183,7 @@ class Factor:
                 raise SingularBlock(f"K_ff is singular ({null_pivots} null pivots): a piece of the body is "
                                     f"not held by any retained node")
         else:
-            try:
-                self._cho = la.cho_factor(np.asarray(K), lower=True, check_finite=False)
-            except la.LinAlgError:
-                raise SingularBlock("K_ff is not positive definite: a piece of the body is not held by any "
-                                    "retained node") from None
+            self._cho = cholesky(np.asarray(K))
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         B = np.asarray(B, dtype=float)

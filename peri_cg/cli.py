@@ -1,0 +1,223 @@
+"""The ``peri-cg`` command line: one subcommand per job, each a small function.
+
+    peri-cg [-h] [--version] COMMAND [command arguments] [PETSc options]
+    mpiexec -n 2 peri-cg info
+
+Arguments are split in two before anything else happens (`split_argv`): peri-cg's own
+arguments come first (the command, its positionals, ``--long`` options and one-letter ``-x``
+options); the first PETSc-style option (a single dash and a name of two or more characters,
+such as ``-log_view``, ``-ksp_type`` or ``-help``) and everything after it go to PETSc's options
+database, as does everything after a literal ``--``. So PETSc options go last:
+
+    peri-cg info -log_view
+    peri-cg info -- -options_file my.opts
+
+PETSc is initialized here, in `main`, with those arguments (``petsc4py.init``), never when
+peri_cg is imported. Output is printed on rank 0 only.
+
+Adding a command: write ``cmd_NAME(args) -> int`` and a ``_add_NAME(subparsers)`` that registers
+it with ``set_defaults(func=cmd_NAME)``, and list it in `COMMANDS`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Sequence
+
+from . import __version__
+
+# Packages PETSc may have been configured with, as (label, name for PETSc.Sys.hasExternalPackage).
+EXTERNAL_PACKAGES = (("MUMPS", "mumps"), ("SuperLU_dist", "superlu_dist"), ("hypre", "hypre"))
+
+
+# --- argument handling ----------------------------------------------------------------------
+
+def is_petsc_option(token: str) -> bool:
+    """A PETSc-style option: one dash, then a name of at least two characters (``-ksp_type``).
+
+    ``-h`` and other one-letter options stay with peri-cg; so do ``--long`` options and negative
+    numbers (``-1.5``).
+    """
+    return (len(token) > 2 and token[0] == "-" and token[1] != "-"
+            and (token[1].isalpha() or token[1] == "_"))
+
+
+def split_argv(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(peri-cg arguments, PETSc arguments): PETSc gets the first PETSc-style option onwards."""
+    argv = list(argv)
+    for position, token in enumerate(argv):
+        if token == "--":
+            return argv[:position], argv[position + 1:]
+        if is_petsc_option(token):
+            return argv[:position], argv[position:]
+    return argv, []
+
+
+def init_petsc(petsc_args: Sequence[str], program: str | None = None):
+    """Initialize petsc4py and slepc4py with ``[program] + petsc_args``; returns the PETSc module.
+
+    If PETSc is already initialized in this process (``main`` called from Python), the arguments
+    are inserted into the existing options database instead.
+    """
+    program = program or (sys.argv[0] if sys.argv and sys.argv[0] else "peri-cg")
+    already = "petsc4py.PETSc" in sys.modules
+    import petsc4py
+
+    petsc4py.init([program] + list(petsc_args))
+    import slepc4py
+
+    slepc4py.init([program] + list(petsc_args))
+    from petsc4py import PETSc
+
+    if already and petsc_args:
+        PETSc.Options().insertString(" ".join(petsc_args))
+    return PETSc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="peri-cg", allow_abbrev=False,
+        description="Multiscale coarse-graining of linear peridynamics on PETSc and SLEPc.",
+        epilog="PETSc options (-log_view, -ksp_type cg, -help, ...) go after the peri-cg arguments, "
+               "or after a literal '--'. Run under MPI with: mpiexec -n 2 peri-cg COMMAND.")
+    parser.add_argument("--version", action="version", version=f"peri_cg {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add in COMMANDS:
+        add(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``peri-cg`` (and ``python -m peri_cg``); returns the exit code."""
+    own, petsc_args = split_argv(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(own)  # -h, --version and usage errors exit before PETSc starts
+    init_petsc(petsc_args)
+    return int(args.func(args) or 0)
+
+
+def _rank() -> int:
+    from petsc4py import PETSc
+
+    return PETSc.COMM_WORLD.getRank()
+
+
+def _print(*lines: str) -> None:
+    """Print on rank 0 of COMM_WORLD only."""
+    if _rank() == 0:
+        print("\n".join(lines), flush=True)
+
+
+# --- info -------------------------------------------------------------------------------------
+
+def environment() -> dict:
+    """Versions, MPI, PETSc configuration and BLAS of this process (PETSc must be initialized).
+
+    Meant for ``peri-cg info`` and for the reports that record with every result what produced it.
+    """
+    import mpi4py
+    import numpy
+    import petsc4py
+    import scipy
+    import slepc4py
+    from mpi4py import MPI
+    from petsc4py import PETSc
+    from slepc4py import SLEPc
+
+    def version(triple):
+        return ".".join(str(part) for part in triple)
+
+    petsc_dir = petsc4py.get_config().get("PETSC_DIR") or os.environ.get("PETSC_DIR", "")
+    # slepc4py has no get_config(): its package sits in SLEPC_DIR/lib/python3/dist-packages.
+    slepc_dir = os.environ.get("SLEPC_DIR") or os.path.abspath(
+        os.path.join(os.path.dirname(slepc4py.__file__), *[os.pardir] * 4))
+    return {
+        "peri_cg": __version__,
+        "PETSc": version(PETSc.Sys.getVersion()),
+        "SLEPc": version(SLEPc.Sys.getVersion()),
+        "petsc4py": petsc4py.__version__,
+        "slepc4py": slepc4py.__version__,
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "mpi4py": mpi4py.__version__,
+        "MPI": MPI.Get_library_version().replace("\x00", "").strip().splitlines()[0].strip(),
+        "ranks": PETSc.COMM_WORLD.getSize(),
+        "PETSC_DIR": petsc_dir,
+        "SLEPC_DIR": slepc_dir,
+        "scalar": f"{numpy.dtype(PETSc.ScalarType).name}, {numpy.dtype(PETSc.IntType).itemsize * 8}-bit indices",
+        "external": {label: bool(PETSc.Sys.hasExternalPackage(name)) for label, name in EXTERNAL_PACKAGES},
+        "blas": _blas(),
+        "python": sys.version.split()[0],
+        "executable": sys.executable,
+    }
+
+
+def _blas() -> list[dict]:
+    """BLAS libraries in this process: those threadpoolctl sees, then the system libblas.so.3.
+
+    Debian's PETSc links the system libblas.so.3, whichever implementation the Debian
+    alternative points to (the netlib reference BLAS unless e.g. libopenblas0-pthread is
+    installed); threadpoolctl does not recognize the reference BLAS, and numpy's and scipy's
+    wheels bring their own OpenBLAS. All are listed so that a slow dense kernel is visible.
+    """
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:  # declared in pyproject.toml; tolerate a partial install
+        found = []
+    else:
+        found = [{"api": info.get("internal_api"), "version": info.get("version"),
+                  "architecture": info.get("architecture"), "threads": info.get("num_threads"),
+                  "library": info.get("filepath")}
+                 for info in threadpool_info() if info.get("user_api") == "blas"]
+    try:
+        with open("/proc/self/maps") as maps:  # Linux: the shared objects mapped into this process
+            loaded = {line.split()[-1] for line in maps if line.rstrip().rsplit("/", 1)[-1].startswith("libblas.so")}
+    except OSError:
+        loaded = set()
+    for path in sorted({os.path.realpath(p) for p in loaded}):
+        lowered = path.lower()
+        kind = next((name for key, name in (("openblas", "OpenBLAS"), ("blis", "BLIS"), ("mkl", "MKL"),
+                                            ("atlas", "ATLAS"), ("/blas/", "reference (netlib)"))
+                     if key in lowered), "unknown implementation")
+        found.append({"api": f"system libblas.so.3 (PETSc, MUMPS): {kind}", "version": None, "architecture": None,
+                      "threads": None, "library": path})
+    return found
+
+
+def format_environment(env: dict) -> list[str]:
+    rows = [(name, str(env[name])) for name in
+            ("peri_cg", "PETSc", "SLEPc", "petsc4py", "slepc4py", "numpy", "scipy", "mpi4py", "MPI", "ranks",
+             "PETSC_DIR", "SLEPC_DIR", "scalar")]
+    rows += [(label, "yes" if present else "no") for label, present in env["external"].items()]
+    for entry in env["blas"] or [{"api": "none found", "library": ""}]:
+        details = ", ".join(str(entry[key]) for key in ("version", "architecture") if entry.get(key))
+        threads = f", {entry['threads']} threads" if entry.get("threads") else ""
+        rows.append(("BLAS", f"{entry['api']}" + (f" {details}" if details else "") + threads
+                     + (f" ({entry['library']})" if entry.get("library") else "")))
+    rows += [("python", f"{env['python']} ({env['executable']})")]
+    width = max(len(name) for name, _ in rows)
+    return [f"{name:<{width}}  {value}" for name, value in rows]
+
+
+def cmd_info(args) -> int:
+    env = environment()
+    _print(json.dumps(env, indent=2) if args.json else "\n".join(format_environment(env)))
+    return 0
+
+
+def _add_info(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "info", help="versions of peri_cg, PETSc, SLEPc, MPI and friends; solver packages; BLAS",
+        description="Print the versions, MPI library and ranks, PETSc/SLEPc installation and the "
+                    "availability of MUMPS, SuperLU_dist and hypre.")
+    parser.add_argument("--json", action="store_true", help="print a JSON object instead of a table")
+    parser.set_defaults(func=cmd_info)
+
+
+# Later subcommands (run, verify, check) register themselves here the same way.
+COMMANDS = [_add_info]
+
+
+if __name__ == "__main__":
+    sys.exit(main())
