@@ -44,17 +44,21 @@ class Level:
     index    m (0 = finest)
     nodes    (n_m,) indices of this level's nodes into level 0, increasing
     volumes  (n_m,) level-m volumes
-    K        level-m stiffness: scipy CSR at level 0, dense ndarray above
+    K        level-m stiffness: scipy CSR at level 0, dense ndarray above; None until built
     dof      DOFs per node
-    seconds  time to build this level
+    seconds  time to build this level's operator
     """
 
     index: int
     nodes: np.ndarray
     volumes: np.ndarray
-    K: sp.csr_matrix | np.ndarray
+    K: sp.csr_matrix | np.ndarray | None
     dof: int
     seconds: float = 0.0
+
+    @property
+    def built(self) -> bool:
+        return self.K is not None
 
     @property
     def n_nodes(self) -> int:
@@ -66,10 +70,14 @@ class Level:
 
     @property
     def nonzeros(self) -> int:
+        if self.K is None:
+            return 0
         return int(self.K.nnz) if sp.issparse(self.K) else int(np.count_nonzero(self.K))
 
     @property
     def memory_bytes(self) -> int:
+        if self.K is None:
+            return 0
         if sp.issparse(self.K):
             return int(self.K.data.nbytes + self.K.indices.nbytes + self.K.indptr.nbytes)
         return int(self.K.nbytes)
@@ -103,8 +111,10 @@ class Level:
 class Hierarchy:
     """Levels of an exact coarsening, ``levels[0]`` the finest (PyAMG style).
 
-    Explicit solution operators S^m are formed only when asked for (`solution_operator`);
-    refinement (`refine`) solves with the excluded block instead.
+    Node sets and volumes of every level are fixed at construction; a level's operator K^m is
+    computed when first needed (``hierarchy[m]`` builds it), so a study that solves only on level
+    3 with the "direct" route factors K^0 once. Explicit solution operators S^m are formed only
+    when asked for (`solution_operator`); `counts` records what was computed.
     """
 
     def __init__(self, body: Body, levels: list[Level], route: str):
@@ -112,18 +122,39 @@ class Hierarchy:
         self.levels = levels
         self.route = route
         self._factors: dict = {}
+        self.counts = {"schur_from_level0": 0, "schur_from_dense": 0, "solution_operators": 0,
+                       "factorizations": 0}
 
     def __len__(self) -> int:
         return len(self.levels)
 
     def __getitem__(self, m: int) -> Level:
-        return self.levels[m]
+        level = self.levels[m]
+        if level.K is None:
+            self._build(m)
+        return level
+
+    def _build(self, m: int):
+        t0 = time.perf_counter()
+        level = self.levels[m]
+        if self.route == "direct" or m == 1:
+            level.K = schur(self.levels[0].K, self.levels[0].dofs(level.nodes))
+            self.counts["schur_from_level0"] += 1
+        else:
+            below = self[m - 1]
+            level.K = schur(below.K, below.dofs(below.local(level.nodes)))
+            self.counts["schur_from_dense"] += 1
+        level.seconds = time.perf_counter() - t0
+        log.info("level %d: %d nodes, %d DOFs, operator in %.3f s", m, level.n_nodes, level.n_dofs, level.seconds)
 
     def summary(self) -> str:
         n0 = self.levels[0].n_dofs
         lines = [f"Hierarchy ({len(self.levels)} levels, route '{self.route}'):",
                  f"{'level':>5} {'nodes':>8} {'DOFs':>8} {'nonzeros':>12} {'fill':>8} {'build s':>9} {'memory MB':>10}"]
         for lev in self.levels:
+            if not lev.built:
+                lines.append(f"{lev.index:>5} {lev.n_nodes:>8} {lev.n_dofs:>8} {'(not built)':>12}")
+                continue
             fill = lev.nonzeros / float(lev.n_dofs) ** 2
             lines.append(f"{lev.index:>5} {lev.n_nodes:>8} {lev.n_dofs:>8} {lev.nonzeros:>12} {fill:>8.4f} "
                          f"{lev.seconds:>9.3f} {lev.memory_bytes / 2**20:>10.2f}")
@@ -143,7 +174,8 @@ class Hierarchy:
     def _factor(self, fine: int, coarse: int, free: np.ndarray) -> Factor:
         key = (fine, coarse)
         if key not in self._factors:
-            K = self.levels[fine].K
+            K = self[fine].K
+            self.counts["factorizations"] += 1
             self._factors[key] = Factor(K[free][:, free] if sp.issparse(K) else K[np.ix_(free, free)])
         return self._factors[key]
 
@@ -153,7 +185,8 @@ class Hierarchy:
         if not 0 <= fine < m < len(self.levels):
             raise InputError(f"solution_operator needs 0 <= fine < m < {len(self.levels)}, got fine={fine}, m={m}")
         kept, free = self._split(fine, m)
-        K = self.levels[fine].K
+        K = self[fine].K
+        self.counts["solution_operators"] += 1
         K_fc = K[free][:, kept].toarray() if sp.issparse(K) else K[np.ix_(free, kept)]
         S = np.zeros((self.levels[fine].n_dofs, len(kept)))
         S[kept] = np.eye(len(kept))
@@ -168,7 +201,7 @@ class Hierarchy:
         the cached factorization: the cost follows the region, and S_R is exact. Cached per call
         site by the caller; applying it to a coarse solution is one small matrix-vector product.
         """
-        lf = self.levels[to]
+        lf = self[to]
         inside = np.flatnonzero(select(self.body.points[lf.nodes], region))
         if len(inside) == 0:
             raise InputError("refine: the region holds no node of the target level")
@@ -196,7 +229,7 @@ class Hierarchy:
         excluded block's inverse decays only about 10x per 0.6 length units on the composite bar,
         so a patch would have to span most of the body to reach round-off.)
         """
-        lc, lf = self.levels[m], self.levels[to]
+        lc, lf = self.levels[m], self[to]
         u = np.asarray(u, dtype=float).reshape(lc.n_nodes, lc.dof)
         if region is not None:
             inside, S_R = self.regional_operator(m, to, region)
@@ -259,8 +292,12 @@ def aggregate_volumes(points_fine: np.ndarray, volumes_fine: np.ndarray, fine_no
 
 
 def coarsen(body: Body, K0: sp.spmatrix, dof: int, levels: int, keep: Sequence[int] | np.ndarray = (),
-            route: str = "direct") -> Hierarchy:
-    """Build levels 0..`levels` from the level-0 stiffness K0 (scipy sparse, as assembled)."""
+            route: str = "direct", build: Sequence[int] | None = None) -> Hierarchy:
+    """Levels 0..`levels` from the level-0 stiffness K0 (scipy sparse, as assembled).
+
+    Node sets and volumes are chosen for every level; operators are built for the levels in
+    `build` (default: all) and for any other level when first accessed.
+    """
     if route not in ROUTES:
         raise InputError(f"coarsening route {route!r} is unknown; use one of {list(ROUTES)}")
     if not isinstance(levels, (int, np.integer)) or levels < 0:
@@ -270,21 +307,16 @@ def coarsen(body: Body, K0: sp.spmatrix, dof: int, levels: int, keep: Sequence[i
                          f"per node needs {(body.n_nodes * dof,) * 2}")
     keep = np.unique(np.asarray(keep, dtype=np.int64))
     lattice = lattice_index(body)
-    K0 = sp.csr_matrix(K0)
-    hierarchy = [Level(0, np.arange(body.n_nodes), body.volumes.copy(), K0, dof)]
+    records = [Level(0, np.arange(body.n_nodes), body.volumes.copy(), sp.csr_matrix(K0), dof)]
     for m in range(1, levels + 1):
-        t0 = time.perf_counter()
-        below = hierarchy[-1]
+        below = records[-1]
         nodes = select_retained(body, below.nodes, m, keep, lattice)
         if len(nodes) == below.n_nodes or len(nodes) < 2:
             raise InputError(f"the body gives at most {m - 1} coarsening levels (level {m} would have "
                              f"{len(nodes)} of {below.n_nodes} nodes); ask for fewer levels")
         volumes = aggregate_volumes(body.points[below.nodes], below.volumes, below.nodes, nodes)
-        if route == "direct":
-            K = schur(K0, hierarchy[0].dofs(nodes))
-        else:
-            K = schur(below.K, below.dofs(below.local(nodes)))
-        hierarchy.append(Level(m, nodes, volumes, K, dof, time.perf_counter() - t0))
-        log.info("level %d: %d nodes, %d DOFs, %.3f s", m, len(nodes), len(nodes) * dof,
-                 hierarchy[-1].seconds)
-    return Hierarchy(body, hierarchy, route)
+        records.append(Level(m, nodes, volumes, None, dof))
+    hierarchy = Hierarchy(body, records, route)
+    for m in (range(1, levels + 1) if build is None else build):
+        hierarchy[m]
+    return hierarchy

@@ -10,7 +10,6 @@ boundary condition and the differences to level 0, measured as
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 
@@ -50,11 +49,9 @@ def compare(solutions: list[Solution], hierarchy: Hierarchy, reference_force: st
 def run_levels(body, K0, dof: int, problem: Problem, levels: int, keep=(), route: str = "direct",
                comm=None) -> tuple[Hierarchy, list[Solution]]:
     """Build the hierarchy (keeping the boundary nodes and `keep`) and solve on every level."""
-    t0 = time.perf_counter()
     keep = np.union1d(problem.nodes_to_keep(), np.asarray(keep, dtype=np.int64))
     hierarchy = coarsen(body, K0, dof, levels, keep, route)
-    hierarchy.levels[0].seconds = time.perf_counter() - t0 - sum(l.seconds for l in hierarchy.levels[1:])
-    solutions = [solve(level, problem, comm) for level in hierarchy.levels]
+    solutions = [solve(hierarchy[m], problem, comm) for m in range(levels + 1)]
     return hierarchy, solutions
 
 

@@ -244,3 +244,17 @@ def test_problem_input_errors():
     dropped = np.setdiff1d(np.arange(body.n_nodes), h[1].nodes)[:1]
     with pytest.raises(pc.InputError, match="keep"):
         Problem([Displacement("a", dropped, [0.0, 0.0])], body.volumes, 2).constraints(h[1])
+
+
+def test_operators_are_built_only_when_needed():
+    body = pc.grid([1.6, 0.8], 0.1)
+    K = pc.stiffness(body, pc.find_bonds(body, 0.3015), pc.BondBased(youngs_modulus=1.0))
+    h = cg.coarsen(body, K, 2, 3, clamped_keep(body), "direct", build=[])
+    assert [lev.built for lev in h.levels] == [True, False, False, False]
+    h[3]
+    assert [lev.built for lev in h.levels] == [True, False, False, True]
+    assert h.counts == {"schur_from_level0": 1, "schur_from_dense": 0, "solution_operators": 0, "factorizations": 0}
+    stepwise = cg.coarsen(body, K, 2, 3, clamped_keep(body), "level", build=[])
+    stepwise[3]
+    assert stepwise.counts["schur_from_level0"] == 1 and stepwise.counts["schur_from_dense"] == 2
+    assert np.abs(stepwise[3].K - h[3].K).max() <= 1e-11 * np.abs(h[3].K).max()
