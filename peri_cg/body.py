@@ -99,6 +99,9 @@ class Body:
         if not np.all(np.isfinite(points)):
             bad = np.flatnonzero(~np.all(np.isfinite(points), axis=1))
             raise InputError(f"Body.points has NaN or infinite coordinates at nodes {bad[:10].tolist()}")
+        for name in ("thickness", "area"):  # before the volumes: grid volumes include them
+            if not (getattr(self, name) > 0 and np.isfinite(getattr(self, name))):
+                raise InputError(f"Body.{name} must be positive and finite, got {getattr(self, name)}")
         volumes = np.ascontiguousarray(self.volumes, dtype=float).reshape(-1)
         if volumes.shape != (n,):
             raise InputError(f"Body.volumes has {volumes.size} entries for {n} points")
@@ -110,11 +113,8 @@ class Body:
         if material.shape != (n,) or not np.issubdtype(material.dtype, np.integer):
             raise InputError(f"Body.material must be {n} integer ids, got dtype {material.dtype} "
                              f"shape {material.shape}")
-        for name in ("thickness", "area"):
-            if not getattr(self, name) > 0:
-                raise InputError(f"Body.{name} must be positive, got {getattr(self, name)}")
-        if self.spacing is not None and not self.spacing > 0:
-            raise InputError(f"Body.spacing must be positive, got {self.spacing}")
+        if self.spacing is not None and not (self.spacing > 0 and np.isfinite(self.spacing)):
+            raise InputError(f"Body.spacing must be positive and finite, got {self.spacing}")
         _check_distinct(points)
         object.__setattr__(self, "points", points)
         object.__setattr__(self, "volumes", volumes)

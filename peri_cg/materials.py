@@ -228,6 +228,10 @@ def resolve(materials, material_ids: np.ndarray) -> dict[int, Law]:
         materials = dict(enumerate(materials))
     elif not isinstance(materials, dict):
         raise InputError(f"materials must be a law, a list of laws or a dict id -> law, got {type(materials).__name__}")
+    ids = np.unique(np.asarray(material_ids))
+    if np.any(ids < 0):  # the assembly indexes per-id tables: -1 would wrap around
+        raise InputError(f"material ids must be non-negative for assembly, the body uses "
+                         f"{ids[ids < 0].tolist()}; renumber them")
     missing = sorted(set(np.unique(material_ids).tolist()) - set(materials))
     if missing:
         raise InputError(f"the body uses material ids {missing} but no law was given for them; "
