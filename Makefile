@@ -6,13 +6,18 @@ export OMPI_ALLOW_RUN_AS_ROOT := 1
 export OMPI_ALLOW_RUN_AS_ROOT_CONFIRM := 1
 MPIEXEC := mpiexec --oversubscribe -n 2
 
-.PHONY: setup demo test test-serial test-mpi bench clean
+.PHONY: setup demo summary test test-serial test-mpi bench clean
 
 setup:
 	@bash scripts/setup.sh
 
+# The main job: the seed's multilevel study of a composite bar with a crack, from its scene file.
 demo: setup
-	$(PY) scripts/demo.py
+	$(VENV)/bin/peri-cg run data/scenes/composite_bar_crack.toml
+
+# Per-operator summary of the default body (nodes, bonds, nonzeros, symmetry, rigid-body residual).
+summary: setup
+	$(PY) scripts/operator_summary.py
 
 test: setup test-serial test-mpi
 
@@ -25,6 +30,7 @@ test-mpi:
 
 bench: setup
 	$(PY) scripts/bench_assembly.py
+	$(PY) scripts/bench_coarsen.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

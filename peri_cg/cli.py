@@ -215,8 +215,88 @@ def _add_info(subparsers) -> None:
     parser.set_defaults(func=cmd_info)
 
 
-# Later subcommands (run, verify, check) register themselves here the same way.
-COMMANDS = [_add_info]
+# --- run, verify, check --------------------------------------------------------------------
+
+def _setup_logging(verbose: bool):
+    import logging
+
+    level = logging.INFO if (verbose and _rank() == 0) else logging.WARNING
+    logging.basicConfig(level=level, format="peri-cg: %(message)s")
+
+
+def _scene_command(func):
+    """Bad input (a bad scene, a missing file) is one clear line on stderr and exit code 2."""
+    def wrapped(args) -> int:
+        from .errors import InputError
+
+        _setup_logging(not getattr(args, "quiet", False))
+        try:
+            return func(args)
+        except InputError as error:
+            if _rank() == 0:
+                print(f"peri-cg: error: {error}", file=sys.stderr, flush=True)
+            return 2
+    return wrapped
+
+
+@_scene_command
+def cmd_run(args) -> int:
+    from . import pipeline, scene
+
+    report = pipeline.run(scene.load(args.scene), args.out)
+    _print(pipeline.markdown(report), f"wrote {', '.join(report['files'])} to "
+           f"{pipeline.make_plan(scene.load(args.scene), args.out).out_dir}")
+    return 0
+
+
+@_scene_command
+def cmd_verify(args) -> int:
+    from . import pipeline, scene
+
+    report = pipeline.run(scene.load(args.scene), args.out, force_invariance=True)
+    inv = report["invariance"]
+    levels = max(r["level"] for r in report["levels"])
+    _print(pipeline.markdown(report),
+           f"invariance: max_rel_displacement_diff={inv['max_rel_displacement_diff']:.3e} "
+           f"max_rel_end_force_diff={inv['max_rel_end_force_diff']:.3e} levels={levels}")
+    return 0 if inv["passed"] else 1
+
+
+@_scene_command
+def cmd_check(args) -> int:
+    from . import pipeline, scene
+    from .coarsen import level_nodes
+
+    loaded = scene.load(args.scene)
+    runner = pipeline.Runner(loaded, args.out)
+    model = scene.build(loaded)
+    try:
+        sizes = [len(nodes) for nodes, _ in level_nodes(model.body, runner.plan.levels, runner.keep_nodes(model))]
+    except scene.SceneError:
+        raise
+    except Exception as error:
+        if type(error).__name__ == "InputError":
+            raise loaded.error("coarsening.levels", str(error)) from None
+        raise
+    _print(f"{args.scene}: ok: {model.body.n_nodes} nodes, {model.bonds.n_bonds} bonds, {model.dof} DOF(s) per "
+           f"node, level sizes {sizes}, solves on levels {runner.plan.solve_levels}, "
+           f"operators on levels {runner.plan.operator_levels}")
+    return 0
+
+
+def _add_scene_commands(subparsers) -> None:
+    for name, func, text in (
+            ("run", cmd_run, "run a scene: build, coarsen, solve and write what its [outputs] ask for"),
+            ("verify", cmd_verify, "run a scene with the invariance check on; exit 1 if it misses its tolerance"),
+            ("check", cmd_check, "validate a scene (keys, types, regions, cracks, levels) without solving")):
+        parser = subparsers.add_parser(name, help=text, description=text)
+        parser.add_argument("scene", help="the scene file (TOML), see docs/scenes.md")
+        parser.add_argument("--out", help="output directory (default: [outputs] dir of the scene)")
+        parser.add_argument("--quiet", action="store_true", help="no progress messages")
+        parser.set_defaults(func=func)
+
+
+COMMANDS = [_add_info, _add_scene_commands]
 
 
 if __name__ == "__main__":

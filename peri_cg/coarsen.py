@@ -291,6 +291,21 @@ def aggregate_volumes(points_fine: np.ndarray, volumes_fine: np.ndarray, fine_no
     return np.bincount(target, weights=volumes_fine, minlength=len(coarse_nodes))
 
 
+def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = ()) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(nodes, volumes) of levels 0..`levels`: the node selection alone, no operator."""
+    keep = np.unique(np.asarray(keep, dtype=np.int64))
+    lattice = lattice_index(body)
+    out = [(np.arange(body.n_nodes), body.volumes.copy())]
+    for m in range(1, levels + 1):
+        below_nodes, below_volumes = out[-1]
+        nodes = select_retained(body, below_nodes, m, keep, lattice)
+        if len(nodes) == len(below_nodes) or len(nodes) < 2:
+            raise InputError(f"the body gives at most {m - 1} coarsening levels (level {m} would have "
+                             f"{len(nodes)} of {len(below_nodes)} nodes); ask for fewer levels")
+        out.append((nodes, aggregate_volumes(body.points[below_nodes], below_volumes, below_nodes, nodes)))
+    return out
+
+
 def coarsen(body: Body, K0: sp.spmatrix, dof: int, levels: int, keep: Sequence[int] | np.ndarray = (),
             route: str = "direct", build: Sequence[int] | None = None) -> Hierarchy:
     """Levels 0..`levels` from the level-0 stiffness K0 (scipy sparse, as assembled).
@@ -305,16 +320,8 @@ def coarsen(body: Body, K0: sp.spmatrix, dof: int, levels: int, keep: Sequence[i
     if K0.shape != (body.n_nodes * dof, body.n_nodes * dof):
         raise InputError(f"K0 has shape {K0.shape}; a body of {body.n_nodes} nodes with {dof} DOFs "
                          f"per node needs {(body.n_nodes * dof,) * 2}")
-    keep = np.unique(np.asarray(keep, dtype=np.int64))
-    lattice = lattice_index(body)
     records = [Level(0, np.arange(body.n_nodes), body.volumes.copy(), sp.csr_matrix(K0), dof)]
-    for m in range(1, levels + 1):
-        below = records[-1]
-        nodes = select_retained(body, below.nodes, m, keep, lattice)
-        if len(nodes) == below.n_nodes or len(nodes) < 2:
-            raise InputError(f"the body gives at most {m - 1} coarsening levels (level {m} would have "
-                             f"{len(nodes)} of {below.n_nodes} nodes); ask for fewer levels")
-        volumes = aggregate_volumes(body.points[below.nodes], below.volumes, below.nodes, nodes)
+    for m, (nodes, volumes) in enumerate(level_nodes(body, levels, keep)[1:], start=1):
         records.append(Level(m, nodes, volumes, None, dof))
     hierarchy = Hierarchy(body, records, route)
     for m in (range(1, levels + 1) if build is None else build):

@@ -1,0 +1,257 @@
+"""Output files of a run, every one written atomically, and the on-disk hierarchy cache.
+
+Atomic writes
+-------------
+`atomic_write(path, write)` calls ``write(tmp)`` with a fresh temporary file
+``<dir>/.<name>.<random>.part`` in the directory of `path`, fsyncs it and renames it onto `path`
+with `os.replace` (atomic on POSIX). If the writer raises anything (KeyboardInterrupt included)
+the temporary file is removed and `path` is untouched. A process killed mid-write (SIGKILL, power
+loss) can leave a stray ``.part`` file behind, but `path` itself holds either its previous complete
+content or nothing: never a truncated file. `atomic_text`, `atomic_json`, `write_vtu`, `write_pvd`
+and `save_hierarchy` all go through it.
+
+ParaView files
+--------------
+`write_vtu` writes one VTU file per level (meshio, one ``vertex`` cell per node, points and vector
+point data padded to 3 components so that ParaView shows them as vectors); `write_pvd` writes a
+ParaView collection (``.pvd``) that lists them, one ``DataSet`` per (timestep, file).
+
+Hierarchy cache (``hierarchy.npz``, format version 1)
+-----------------------------------------------------
+One uncompressed NumPy ``.npz`` archive (`np.savez`, read with ``allow_pickle=False``) holding:
+
+=======================  =======================================================================
+``version``              int64 scalar, `FORMAT_VERSION`
+``key``                  unicode scalar: hex digest of the scene content that determines the
+                         hierarchy (chosen by the caller, e.g. SHA-256 of the relevant scene parts)
+``route``                unicode scalar: the coarsening route ("direct" or "level")
+``n_levels``             int64 scalar
+``level<m>/index``       int64 scalar m
+``level<m>/nodes``       (n_m,) level-0 indices of the nodes of level m
+``level<m>/volumes``     (n_m,) level-m volumes
+``level<m>/dof``         int64 scalar, DOFs per node
+``level<m>/seconds``     float64 scalar, time it took to build the level's operator
+``level<m>/K_data``      a sparse K (level 0): its CSR arrays ``data``, ``indices``, ``indptr``
+``level<m>/K_indices``   and the (2,) int64 ``shape``
+``level<m>/K_indptr``
+``level<m>/K_shape``
+``level<m>/K``           a dense K (coarse levels)
+``checksum``             unicode scalar: SHA-256 hex digest over every other array, in sorted
+                         name order; for each array the name, the dtype string (``dtype.str``),
+                         the shape and the C-ordered bytes (see `checksum`)
+=======================  =======================================================================
+
+An unbuilt level stores no K at all; after loading, it is built on first access as usual.
+`load_hierarchy` returns None, and logs why at INFO, when the file is missing, unreadable or
+truncated, has another key or format version, does not fit the body, or fails its checksum.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import re
+import secrets
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Callable, Iterable
+
+import meshio
+import numpy as np
+import scipy.sparse as sp
+
+from .body import Body
+from .coarsen import Hierarchy, Level
+
+log = logging.getLogger(__name__)
+
+FORMAT_VERSION = 1
+HIERARCHY_FILE = "hierarchy.npz"
+
+
+# --- atomic writes ---------------------------------------------------------------------------
+
+def atomic_write(path, write: Callable[[str], None]) -> Path:
+    """Run ``write(tmp)`` on a temporary file next to `path`, then fsync and rename it onto `path`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = str(path.parent / f".{path.name}.{secrets.token_hex(6)}.part")
+    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # usual mode, unlike mkstemp
+    try:
+        write(tmp)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    _fsync_directory(path.parent)
+    return path
+
+
+def _fsync_directory(directory: Path) -> None:
+    """Make the rename durable too (best effort: not every platform can open a directory)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_text(path, text: str) -> Path:
+    def write(tmp):
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+
+    return atomic_write(path, write)
+
+
+def _jsonable(obj):
+    """`json` fallback for numpy scalars and arrays (and paths)."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
+def atomic_json(path, obj) -> Path:
+    """JSON with indent=2; numpy scalars and arrays become Python numbers and lists."""
+    return atomic_text(path, json.dumps(obj, indent=2, default=_jsonable) + "\n")
+
+
+# --- ParaView --------------------------------------------------------------------------------
+
+def _pad3(array: np.ndarray) -> np.ndarray:
+    return np.hstack([array, np.zeros((len(array), 3 - array.shape[1]), dtype=array.dtype)])
+
+
+def write_vtu(path, points: np.ndarray, point_data: dict) -> Path:
+    """Point cloud as VTU: one vertex cell per node; points and (n, k<3) data padded to 3 components."""
+    points = np.asarray(points, dtype=float)
+    points = points.reshape(-1, 1) if points.ndim == 1 else points
+    if points.ndim != 2 or not 1 <= points.shape[1] <= 3:
+        raise ValueError(f"write_vtu: points must be (n, 1..3), got shape {points.shape}")
+    n = len(points)
+    data = {}
+    for name, values in point_data.items():
+        values = np.asarray(values)
+        if values.shape[:1] != (n,) or values.ndim > 2:
+            raise ValueError(f"write_vtu: point data {name!r} has shape {values.shape}; need ({n},) or ({n}, k)")
+        data[name] = _pad3(values) if values.ndim == 2 and values.shape[1] < 3 else values
+    mesh = meshio.Mesh(_pad3(points), [("vertex", np.arange(n).reshape(-1, 1))], point_data=data)
+    return atomic_write(path, lambda tmp: meshio.write(tmp, mesh, file_format="vtu"))
+
+
+def write_pvd(path, entries: Iterable[tuple[float, str]]) -> Path:
+    """ParaView collection of (timestep or level, file) entries; files relative to the .pvd's folder."""
+    root = ET.Element("VTKFile", type="Collection", version="0.1", byte_order="LittleEndian")
+    collection = ET.SubElement(root, "Collection")
+    for timestep, filename in entries:
+        ET.SubElement(collection, "DataSet", timestep=repr(timestep), group="", part="0", file=str(filename))
+    ET.indent(root)
+    text = '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+    return atomic_text(path, text)
+
+
+# --- hierarchy cache -------------------------------------------------------------------------
+
+def checksum(arrays: dict) -> str:
+    """SHA-256 over the arrays in sorted name order: name, dtype, shape and bytes of each."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        array = np.ascontiguousarray(arrays[name])
+        digest.update(name.encode())
+        digest.update(array.dtype.str.encode())
+        digest.update(repr(array.shape).encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
+def _hierarchy_arrays(hierarchy: Hierarchy, key: str) -> dict:
+    arrays = {"version": np.int64(FORMAT_VERSION), "key": np.str_(key), "route": np.str_(hierarchy.route),
+              "n_levels": np.int64(len(hierarchy.levels))}
+    for m, level in enumerate(hierarchy.levels):
+        p = f"level{m}/"
+        arrays.update({p + "index": np.int64(level.index), p + "nodes": np.asarray(level.nodes),
+                       p + "volumes": np.asarray(level.volumes), p + "dof": np.int64(level.dof),
+                       p + "seconds": np.float64(level.seconds)})
+        if level.K is None:
+            continue
+        if sp.issparse(level.K):
+            K = sp.csr_matrix(level.K)
+            arrays.update({p + "K_data": K.data, p + "K_indices": K.indices, p + "K_indptr": K.indptr,
+                           p + "K_shape": np.asarray(K.shape, dtype=np.int64)})
+        else:
+            arrays[p + "K"] = np.asarray(level.K)
+    arrays = {name: np.asarray(value) for name, value in arrays.items()}
+    arrays["checksum"] = np.asarray(checksum(arrays))
+    return arrays
+
+
+def save_hierarchy(path, hierarchy: Hierarchy, key: str) -> Path:
+    """Write the hierarchy (node sets, volumes and the operators built so far) to `path` atomically."""
+    if not isinstance(key, str) or not re.fullmatch(r"[0-9a-fA-F]+", key):
+        raise ValueError(f"save_hierarchy: key must be a hex string (a hash of the scene), got {key!r}")
+    arrays = _hierarchy_arrays(hierarchy, key)
+
+    def write(tmp):
+        with open(tmp, "wb") as f:  # a file object: given a name, np.savez would append ".npz"
+            np.savez(f, **arrays)
+
+    return atomic_write(path, write)
+
+
+def load_hierarchy(path, key: str, body: Body) -> Hierarchy | None:
+    """The hierarchy cached at `path` for `key`, or None (logged at INFO) if it cannot be trusted."""
+    path = Path(path)
+
+    def reject(reason: str):
+        log.info("hierarchy cache %s not used: %s", path, reason)
+        return None
+
+    if not path.is_file():
+        return reject("no such file")
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = {name: archive[name] for name in archive.files}
+    except Exception as error:  # truncated or corrupted archives fail in many ways
+        return reject(f"unreadable ({type(error).__name__}: {error})")
+    try:
+        version, stored_key = int(arrays["version"]), str(arrays["key"])
+        if version != FORMAT_VERSION:
+            return reject(f"format version {version}, this version reads {FORMAT_VERSION}")
+        if stored_key != key:
+            return reject(f"made for another scene (key {stored_key[:12]}..., wanted {key[:12]}...)")
+        stored_sum = str(arrays.pop("checksum"))
+        if checksum(arrays) != stored_sum:
+            return reject("checksum mismatch")
+        levels = [_level(arrays, m) for m in range(int(arrays["n_levels"]))]
+        route = str(arrays["route"])
+    except (KeyError, ValueError, TypeError) as error:
+        return reject(f"incomplete ({type(error).__name__}: {error})")
+    if not levels or levels[0].n_nodes != body.n_nodes:
+        return reject(f"level 0 has {levels[0].n_nodes if levels else 0} nodes, the body {body.n_nodes}")
+    log.info("hierarchy loaded from %s (%d levels, %d built)", path, len(levels), sum(l.built for l in levels))
+    return Hierarchy(body, levels, route)
+
+
+def _level(arrays: dict, m: int) -> Level:
+    p = f"level{m}/"
+    if p + "K_data" in arrays:
+        K = sp.csr_matrix((arrays[p + "K_data"], arrays[p + "K_indices"], arrays[p + "K_indptr"]),
+                          shape=tuple(int(s) for s in arrays[p + "K_shape"]))
+    else:
+        K = arrays.get(p + "K")
+    return Level(int(arrays[p + "index"]), arrays[p + "nodes"], arrays[p + "volumes"], K,
+                 int(arrays[p + "dof"]), float(arrays[p + "seconds"]))
