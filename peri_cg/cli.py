@@ -271,7 +271,12 @@ def cmd_check(args) -> int:
     runner = pipeline.Runner(loaded, args.out)
     model = scene.build(loaded)
     try:
-        sizes = [len(nodes) for nodes, _ in level_nodes(model.body, runner.plan.levels, runner.keep_nodes(model))]
+        from .bonds import components
+
+        labels = components(model.body.n_nodes, model.bonds)[1]
+        floating = loaded.section("coarsening").get("floating", "keep")
+        sizes = [len(nodes) for nodes, _ in level_nodes(model.body, runner.plan.levels, runner.keep_nodes(model),
+                                                         labels, model.dof, floating)]
     except scene.SceneError:
         raise
     except Exception as error:

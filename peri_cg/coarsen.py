@@ -29,6 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from . import pieces
 from .body import Body, Region, select
 from .errors import InputError
 from .schur import Factor, schur
@@ -291,14 +292,40 @@ def aggregate_volumes(points_fine: np.ndarray, volumes_fine: np.ndarray, fine_no
     return np.bincount(target, weights=volumes_fine, minlength=len(coarse_nodes))
 
 
-def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = ()) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(nodes, volumes) of levels 0..`levels`: the node selection alone, no operator."""
+FLOATING = ("keep", "refuse")
+
+
+def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), labels: np.ndarray | None = None,
+                dof: int = 1, floating: str = "keep") -> list[tuple[np.ndarray, np.ndarray]]:
+    """(nodes, volumes) of levels 0..`levels`: the node selection alone, no operator.
+
+    `labels` (the piece of each node, see pieces.components) enables the floating-piece rule:
+    a piece whose rigid motion the retained nodes of a level do not fix would make K_ff
+    singular. With floating = "keep" a few well-spread nodes of that piece (pieces.anchors) are
+    kept on that level and all coarser ones, so the coarse DOFs carry its rigid motion; with
+    "refuse" it is an InputError naming the piece and its nodes.
+    """
+    if floating not in FLOATING:
+        raise InputError(f"coarsening floating rule {floating!r} is unknown; use one of {list(FLOATING)}")
     keep = np.unique(np.asarray(keep, dtype=np.int64))
     lattice = lattice_index(body)
     out = [(np.arange(body.n_nodes), body.volumes.copy())]
     for m in range(1, levels + 1):
         below_nodes, below_volumes = out[-1]
         nodes = select_retained(body, below_nodes, m, keep, lattice)
+        if labels is not None:
+            for piece, members in pieces.unpinned(labels, below_nodes, nodes, body.points, dof):
+                if floating == "refuse":
+                    whole = np.flatnonzero(labels == piece)
+                    raise InputError(f"piece {piece} of the body ({len(whole)} nodes: {whole[:12].tolist()}"
+                                     f"{' ...' if len(whole) > 12 else ''}) is not held by the retained nodes of "
+                                     f"level {m}, so K_ff would be singular; set coarsening floating = 'keep', "
+                                     f"keep a region in it, or remove the piece")
+                extra = members[pieces.anchors(body.points[members], dof)]
+                log.info("level %d: piece %d (%d nodes) floats; keeping its nodes %s", m, piece, len(members),
+                         extra.tolist())
+                keep = np.union1d(keep, extra)
+                nodes = np.union1d(nodes, extra)
         if len(nodes) == len(below_nodes) or len(nodes) < 2:
             raise InputError(f"the body gives at most {m - 1} coarsening levels (level {m} would have "
                              f"{len(nodes)} of {len(below_nodes)} nodes); ask for fewer levels")
@@ -307,11 +334,12 @@ def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = ()) 
 
 
 def coarsen(body: Body, K0: sp.spmatrix, dof: int, levels: int, keep: Sequence[int] | np.ndarray = (),
-            route: str = "direct", build: Sequence[int] | None = None) -> Hierarchy:
+            route: str = "direct", build: Sequence[int] | None = None, floating: str = "keep") -> Hierarchy:
     """Levels 0..`levels` from the level-0 stiffness K0 (scipy sparse, as assembled).
 
-    Node sets and volumes are chosen for every level; operators are built for the levels in
-    `build` (default: all) and for any other level when first accessed.
+    Node sets and volumes are chosen for every level (pieces cut loose by cracks are handled by
+    the `floating` rule, see `level_nodes`); operators are built for the levels in `build`
+    (default: all) and for any other level when first accessed.
     """
     if route not in ROUTES:
         raise InputError(f"coarsening route {route!r} is unknown; use one of {list(ROUTES)}")
@@ -321,7 +349,8 @@ def coarsen(body: Body, K0: sp.spmatrix, dof: int, levels: int, keep: Sequence[i
         raise InputError(f"K0 has shape {K0.shape}; a body of {body.n_nodes} nodes with {dof} DOFs "
                          f"per node needs {(body.n_nodes * dof,) * 2}")
     records = [Level(0, np.arange(body.n_nodes), body.volumes.copy(), sp.csr_matrix(K0), dof)]
-    for m, (nodes, volumes) in enumerate(level_nodes(body, levels, keep)[1:], start=1):
+    labels = pieces.components(K0, dof)[1]
+    for m, (nodes, volumes) in enumerate(level_nodes(body, levels, keep, labels, dof, floating)[1:], start=1):
         records.append(Level(m, nodes, volumes, None, dof))
     hierarchy = Hierarchy(body, records, route)
     for m in (range(1, levels + 1) if build is None else build):

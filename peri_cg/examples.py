@@ -46,7 +46,7 @@ def composite_bar_crack(spacing: float = 0.025, length: float = 4.0, height: flo
         pulled = Displacement("right", right, [1e-3 * length, None])
     else:
         pulled = Force("right", right, total=[1.0e3, 0.0])
-    problem = Problem([Displacement("left", left, [0.0, 0.0]), pulled], body.volumes, 2)
+    problem = Problem([Displacement("left", left, [0.0, 0.0]), pulled], body.volumes, 2, body.points)
     return Study(body, bonds, materials, problem, crack)
 
 

@@ -175,8 +175,10 @@ class Runner:
         with self.stage("coarsen", missing, reused):
             if hierarchy is None:
                 try:
+                    coarsening = self.scene.section("coarsening")
                     hierarchy = coarsen(model.body, K0, model.dof, plan.levels, keep,
-                                        self.scene.section("coarsening").get("route", "direct"), build=[])
+                                        coarsening.get("route", "direct"), build=[],
+                                        floating=coarsening.get("floating", "keep"))
                 except SceneError:
                     raise
                 except Exception as error:

@@ -27,6 +27,7 @@ from typing import Sequence
 import numpy as np
 import scipy.sparse as sp
 
+from . import pieces
 from .coarsen import Level
 from .errors import InputError
 
@@ -52,11 +53,17 @@ class Force:
 
 @dataclasses.dataclass(frozen=True)
 class Problem:
-    """A set of boundary conditions on level-0 nodes (volumes are level-0 volumes)."""
+    """A set of boundary conditions on level-0 nodes (volumes are level-0 volumes).
+
+    With the level-0 `points0`, `solve` first checks that the displacement conditions hold every
+    piece of the body (a piece cut loose by a crack and held by none makes the constrained
+    problem singular) and refuses with the piece's nodes otherwise.
+    """
 
     conditions: Sequence[Displacement | Force]
     volumes0: np.ndarray
     dof: int
+    points0: np.ndarray | None = None
 
     def __post_init__(self):
         names = [c.name for c in self.conditions]
@@ -69,6 +76,25 @@ class Problem:
             if len(vec) != self.dof:
                 raise InputError(f"boundary condition {c.name!r} has {len(vec)} components; the body has "
                                  f"{self.dof} DOFs per node")
+
+    def check_supported(self, level: Level) -> None:
+        """InputError if some piece of this level is not held by the displacement conditions."""
+        if self.points0 is None:
+            return
+        labels = pieces.components(level.K, level.dof)[1]
+        fixed, _ = self.constraints(level)
+        constrained = np.zeros(level.n_dofs, dtype=bool)
+        constrained[fixed] = True
+        constrained = constrained.reshape(level.n_nodes, level.dof)
+        points = self.points0[level.nodes]
+        for piece in np.unique(labels):
+            members = np.flatnonzero(labels == piece)
+            if not pieces.pins_rigid_motion(points[members], level.dof, points.shape[1], constrained[members]):
+                nodes = level.nodes[members]
+                raise InputError(f"level {level.index}: piece {piece} of the body ({len(nodes)} nodes: "
+                                 f"{nodes[:12].tolist()}{' ...' if len(nodes) > 12 else ''}) is not held by any "
+                                 f"displacement condition, so the constrained problem is singular; prescribe a "
+                                 f"displacement on it or remove it from the body")
 
     def nodes_to_keep(self) -> np.ndarray:
         return np.unique(np.concatenate([np.atleast_1d(c.nodes) for c in self.conditions]))
@@ -191,6 +217,7 @@ def solve(level: Level, problem: Problem, comm=None, prefix: str = "solve_",
 
     comm = comm or PETSc.COMM_WORLD
     t0 = time.perf_counter()
+    problem.check_supported(level)
     f = problem.load(level)
     fixed, values = problem.constraints(level)
     if sp.issparse(level.K):

@@ -58,7 +58,8 @@ SCHEMA: dict[str, Any] = {
     "boundary": ([{"region": (str, True, None), "displacement": (list, False, None), "force": (list, False, None),
                    "force_density": (list, False, None)}], False),
     "coarsening": ({"levels": (int, True, None), "method": (str, False, ("exact",)),
-                    "route": (str, False, ("direct", "level")), "keep": (list, False, None)}, False),
+                    "route": (str, False, ("direct", "level")), "keep": (list, False, None),
+                    "floating": (str, False, ("keep", "refuse"))}, False),
     "outputs": ({"dir": (str, False, None), "solve_levels": (list, False, None), "invariance": (bool, False, None),
                  "tolerance": (NUM, False, None),
                  "micromodulus_figure": (dict, False, {"node": (list, True, None)}),
@@ -437,7 +438,7 @@ def build(scene: Scene) -> Model:
             kwargs = {"total": value} if given[0] == "force" else {"density": value}
             conditions.append(Force(name, nodes, **kwargs))
     try:
-        problem = Problem(conditions, body.volumes, dof)
+        problem = Problem(conditions, body.volumes, dof, body.points)
     except InputError as error:
         raise scene.error("boundary", str(error)) from None
     mixing = scene.section("bonds").get("mixing", "harmonic")

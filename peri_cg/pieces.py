@@ -1,0 +1,90 @@
+"""Pieces of a body: connected components of the stiffness graph, and what holds each one.
+
+A crack can cut a piece loose. If no retained node (or too few) of a coarsening step lies in a
+piece, the excluded block K_ff contains that piece's rigid motion and is singular; if no
+displacement condition holds a piece, the constrained problem is singular. Both are detected
+here from the graph and the coordinates, before any factorization:
+
+* `components(K, dof)`: pieces from the nonzero pattern of K (any law: bond-based, LPS, diffusion).
+* `pins_rigid_motion(points, dof)`: whether prescribing the DOFs of these nodes removes every
+  rigid motion of a piece (rank of the rigid-mode matrix restricted to them).
+* `anchors(points, dof)`: a few well-spread nodes of a piece that pin it (farthest-point sampling).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+
+def components(K: sp.spmatrix | np.ndarray, dof: int) -> tuple[int, np.ndarray]:
+    """(count, label per node) of the graph whose edges are the nonzero blocks of K."""
+    if sp.issparse(K):
+        coo = sp.coo_matrix(K)
+        keep = coo.data != 0
+        rows, cols = coo.row[keep] // dof, coo.col[keep] // dof
+    else:
+        rows, cols = np.nonzero(np.asarray(K))
+        rows, cols = rows // dof, cols // dof
+    n = K.shape[0] // dof
+    graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    return connected_components(graph, directed=False)
+
+
+def rigid_modes_matrix(points: np.ndarray, dof: int) -> np.ndarray:
+    """Rigid motions evaluated at the points, (n dof, n_modes), not orthonormalized."""
+    n, d = points.shape
+    if dof == 1:
+        return np.ones((n, 1))
+    x = points - points.mean(axis=0)
+    modes = []
+    for a in range(d):
+        t = np.zeros((n, d))
+        t[:, a] = 1.0
+        modes.append(t.ravel())
+    for a, b in ([(0, 1)] if d == 2 else [(0, 1), (1, 2), (0, 2)] if d == 3 else []):
+        r = np.zeros((n, d))
+        r[:, a], r[:, b] = -x[:, b], x[:, a]
+        modes.append(r.ravel())
+    return np.stack(modes, axis=1)
+
+
+def n_rigid_modes(dim: int, dof: int) -> int:
+    return 1 if dof == 1 else {1: 1, 2: 3, 3: 6}[dim]
+
+
+def pins_rigid_motion(points: np.ndarray, dof: int, dim: int | None = None,
+                      constrained: np.ndarray | None = None) -> bool:
+    """Do these nodes (all components, or the (n, dof) boolean `constrained`) fix every rigid motion?"""
+    dim = points.shape[1] if dim is None else dim
+    if len(points) == 0:
+        return False
+    R = rigid_modes_matrix(points, dof)
+    if constrained is not None:
+        R = R[np.asarray(constrained).reshape(-1)]
+    if R.shape[0] == 0:
+        return False
+    s = np.linalg.svd(R / max(1.0, np.abs(R).max()), compute_uv=False)
+    return len(s) >= n_rigid_modes(dim, dof) and s[n_rigid_modes(dim, dof) - 1] > 1e-8 * s[0]
+
+
+def anchors(points: np.ndarray, dof: int) -> np.ndarray:
+    """Indices of a few nodes that pin the piece: farthest-point sampling from its centroid."""
+    chosen = [int(np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1)))]
+    while not pins_rigid_motion(points[chosen], dof) and len(chosen) < len(points):
+        distance = np.min(np.linalg.norm(points[:, None, :] - points[chosen][None, :, :], axis=2), axis=1)
+        chosen.append(int(np.argmax(distance)))
+    return np.array(sorted(chosen))
+
+
+def unpinned(labels: np.ndarray, nodes: np.ndarray, retained: np.ndarray, points: np.ndarray,
+             dof: int) -> list[tuple[int, np.ndarray]]:
+    """Pieces (label, their nodes among `nodes`) whose rigid motion `retained` nodes do not fix."""
+    out = []
+    node_labels = labels[nodes]
+    retained_labels = labels[retained]
+    for piece in np.unique(node_labels):
+        held = retained[retained_labels == piece]
+        if not pins_rigid_motion(points[held], dof, points.shape[1]):
+            out.append((int(piece), nodes[node_labels == piece]))
+    return out
