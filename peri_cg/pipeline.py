@@ -6,7 +6,8 @@ Stages, in order (a stage runs only when a requested output depends on it):
     assemble             K^0, unless a cached hierarchy holds it
     coarsen              node sets of every level; operators K^m of the levels that are used
     solve level m        for m in outputs.solve_levels, plus level 0 when invariance is asked
-    invariance           every solved level against level 0
+    invariance           every solved level against level 0 (a warning when it misses the tolerance)
+    stability            SLEPc spectra of every level (outputs.stability; never otherwise)
     refine               rows of the solution operator for outputs.refine.region (explicit S)
     micromodulus_figure  log10 |C^m(x, .)| for m = 0..M (needs every level's operator)
     displacement_figure  u_component^m for the solved levels
@@ -53,6 +54,8 @@ class Plan:
     vtu: bool
     hierarchy_file: bool
     out_dir: str
+    stability: bool = False
+    stability_warn_only: bool = False
 
 
 def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool = False) -> Plan:
@@ -84,7 +87,12 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
             raise scene.error("outputs.refine.level", f"must be a solved coarse level (1..{levels} and in "
                                                       f"solve_levels), got {source}")
         refine = dict(refine, level=source)
-    operators = set(solve) | (set(range(levels + 1)) if figure is not None else set())
+    stability = outputs.get("stability", False)
+    if isinstance(stability, dict):
+        stability, warn_only = True, bool(stability.get("warn_only", False))
+    else:
+        stability, warn_only = bool(stability), False
+    operators = set(solve) | (set(range(levels + 1)) if figure is not None or stability else set())
     if refine is not None:
         operators |= {0, refine["level"]}
     component = None
@@ -93,7 +101,7 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
     return Plan(levels, solve, sorted(operators), invariance, float(outputs.get("tolerance", 1e-10)), refine,
                 figure["node"] if figure else None, component, bool(outputs.get("vtu", False)),
                 bool(outputs.get("hierarchy_file", False)),
-                out_dir or outputs.get("dir", os.path.join("out", scene.name)))
+                out_dir or outputs.get("dir", os.path.join("out", scene.name)), stability, warn_only)
 
 
 class Runner:
@@ -109,6 +117,7 @@ class Runner:
         self.stages: list[StageRecord] = []
         self.levels: dict[int, dict] = {}
         self.files: list[str] = []
+        self.warnings: list[str] = []
 
     # -- bookkeeping ---------------------------------------------------------------------------
     def stage(self, name: str, needed: bool, reason: str = "not requested by the scene's outputs"):
@@ -158,7 +167,8 @@ class Runner:
             model = build(self.scene)  # body, regions, materials, cracks, bonds and the problem
         self.model = model
         keep = self.keep_nodes(model)
-        key = self.scene.hierarchy_key(keep)
+        self.check_outputs(model)
+        key = self.scene.hierarchy_key(keep, model.body)
         cache = os.path.join(plan.out_dir, "hierarchy.npz")
         hierarchy = io.load_hierarchy(cache, key, model.body) if plan.hierarchy_file else None
         if hierarchy is not None and len(hierarchy) != plan.levels + 1:
@@ -211,6 +221,14 @@ class Runner:
                 for r in compare([solutions[m] for m in plan.solve_levels], hierarchy, pulled):
                     self.levels[r.level].update(max_rel_displacement_diff=r.max_rel_displacement_diff,
                                                 rel_end_force_diff=r.rel_end_force_diff)
+                    worst = max(r.max_rel_displacement_diff, r.rel_end_force_diff)
+                    if worst > plan.tolerance:
+                        self.warn(f"level {r.level} differs from level 0 by {worst:.2e}, above the invariance "
+                                  f"tolerance {plan.tolerance:.0e}: round-off in this level's operator or solve "
+                                  f"(see outputs.stability for its condition number)")
+        with self.stage("stability", plan.stability):
+            if plan.stability:
+                self.stability(model, hierarchy)
         refined = None
         with self.stage("refine", plan.refine is not None):
             if plan.refine is not None:
@@ -237,7 +255,30 @@ class Runner:
         self.comm.barrier()
         return report
 
+    def warn(self, text: str):
+        self.warnings.append(text)
+        if self.rank0:
+            log.warning("%s", text)
+
     # -- helpers of the stages -------------------------------------------------------------------
+    def stability(self, model, hierarchy):
+        from . import stability
+        from .assemble import node_constants
+
+        density = node_constants(model.body, model.materials, lambda law: law.density)
+        for m in range(len(hierarchy)):
+            lev = hierarchy[m]
+            fixed, _ = model.problem.constraints(lev) if model.problem.conditions else (np.zeros(0, int), None)
+            spectrum = stability.level_spectrum(lev, model.body.points, fixed, density[lev.nodes], self.comm)
+            self.levels[m]["stability"] = dataclasses.asdict(spectrum)
+            try:
+                found = stability.check(spectrum, self.plan.tolerance if self.plan.invariance else None,
+                                        warn_only=self.plan.stability_warn_only)
+            except stability.StabilityError as error:
+                raise self.scene.error("outputs.stability", str(error)) from None
+            for text in found:
+                self.warn(text)
+
     def keep_nodes(self, model: Model) -> np.ndarray:
         """Nodes kept on every level: boundary sets, coarsening.keep regions, the figure's node."""
         from .examples import nearest_node
@@ -254,6 +295,23 @@ class Runner:
                 raise self.scene.error("outputs.micromodulus_figure.node", f"needs {model.body.dim} coordinates")
             keep.append(np.array([nearest_node(model.body.points, x)]))
         return np.unique(np.concatenate(keep)) if keep else np.zeros(0, dtype=np.int64)
+
+    def check_outputs(self, model: Model) -> None:
+        """What the outputs ask of the model, checked before any stage computes or writes anything."""
+        from .scene import _resolve_region
+
+        plan = self.plan
+        if plan.micromodulus_node is not None and model.body.dim != 2:
+            raise self.scene.error("outputs.micromodulus_figure", "figures are drawn for 2D scenes only")
+        if plan.displacement_component is not None:
+            a = plan.displacement_component
+            if not 0 <= a < model.dof:
+                raise self.scene.error("outputs.displacement_figure.component",
+                                       f"must be 0..{model.dof - 1}, got {a}")
+            if model.body.dim != 2:
+                raise self.scene.error("outputs.displacement_figure", "figures are drawn for 2D scenes only")
+        if plan.refine is not None:
+            _resolve_region(self.scene, "outputs.refine.region", plan.refine["region"], model.body, model.regions)
 
     def reference_condition(self, model: Model) -> str:
         """The boundary whose force scales the force differences: the largest force."""
@@ -292,8 +350,6 @@ class Runner:
             with np.errstate(divide="ignore"):
                 values.append(np.where(norm > 0, np.log10(norm), np.nan))
             points.append(model.body.points[lev.nodes])
-        if model.body.dim != 2:
-            raise self.scene.error("outputs.micromodulus_figure", "figures are drawn for 2D scenes only")
         crack = model.cracks[0] if model.cracks else None
         titles = [f"level {m}: {len(p)} nodes, log10 |C^m(x, .)|" for m, p in enumerate(points)]
         self.write("micromodulus.png", lambda path: level_panels(points, values, titles, path, "log10 |C|",
@@ -302,11 +358,7 @@ class Runner:
     def displacement_figure(self, model, hierarchy, solutions):
         from .plot import level_panels
 
-        a = self.plan.displacement_component
-        if not 0 <= a < model.dof:
-            raise self.scene.error("outputs.displacement_figure.component", f"must be 0..{model.dof - 1}, got {a}")
-        if model.body.dim != 2:
-            raise self.scene.error("outputs.displacement_figure", "figures are drawn for 2D scenes only")
+        a = self.plan.displacement_component  # checked against the model by check_outputs
         levels = sorted(solutions)
         points = [model.body.points[hierarchy[m].nodes] for m in levels]
         values = [solutions[m].u[:, a] for m in levels]
@@ -353,6 +405,7 @@ class Runner:
             "invariance": self.invariance_summary(levels),
             "refine": getattr(self, "refined", None),
             "counts": dict(self.hierarchy.counts),
+            "warnings": list(self.warnings),
             "files": sorted(set(self.files) | {"report.json", "report.md"}),
         }
 
@@ -394,6 +447,20 @@ def markdown(report: dict) -> str:
                       f"({'pass' if inv['passed'] else 'FAIL'} at tolerance {inv['tolerance']:.0e})"]
     if report.get("refine"):
         lines += ["", f"Refinement to level 0 in a region: {report['refine']}"]
+    spectra = [r["stability"] for r in report["levels"] if "stability" in r]
+    if spectra:
+        lines += ["", "Stability (SLEPc): eigenvalues of K^m, nullspace, constrained condition number, "
+                      "critical time step of central differences:", "",
+                  "| level | lambda_min | lambda_max | null dim (rigid) | cond (constrained) | symmetry | dt_crit |",
+                  "|---:|---:|---:|---:|---:|---:|---:|"]
+        for s in spectra:
+            cond = f"{s['condition_constrained']:.2e}" if s["condition_constrained"] is not None else "-"
+            dt = f"{s['critical_time_step']:.3e}" if s["critical_time_step"] is not None else "-"
+            lines.append(f"| {s['level']} | {s['smallest'][0]:.3e} | {s['lambda_max']:.3e} | {s['nullspace_dim']} "
+                         f"({s['expected_nullspace_dim']}{', rigid' if s['nullspace_is_rigid'] else ', NOT rigid'}) | "
+                         f"{cond} | {s['symmetry_error']:.1e} | {dt} |")
+    if report.get("warnings"):
+        lines += ["", "Warnings:", ""] + [f"- {w}" for w in report["warnings"]]
     lines += ["", "| stage | ran | seconds | reason skipped |", "|---|---|---:|---|"]
     for s in report["stages"]:
         lines.append(f"| {s['name']} | {'yes' if s['ran'] else 'no'} | {s['seconds']:.3f} | {s['reason']} |")
