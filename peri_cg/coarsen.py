@@ -136,6 +136,16 @@ class Hierarchy:
         return level
 
     def _build(self, m: int):
+        from petsc4py import PETSc
+
+        stage = PETSc.Log.Stage(f"build level {m}")  # -log_view: the cost of each level
+        stage.push()
+        try:
+            self._build_operator(m)
+        finally:
+            stage.pop()
+
+    def _build_operator(self, m: int):
         t0 = time.perf_counter()
         level = self.levels[m]
         if self.route == "direct" or m == 1:

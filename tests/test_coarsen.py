@@ -258,3 +258,19 @@ def test_operators_are_built_only_when_needed():
     stepwise[3]
     assert stepwise.counts["schur_from_level0"] == 1 and stepwise.counts["schur_from_dense"] == 2
     assert np.abs(stepwise[3].K - h[3].K).max() <= 1e-11 * np.abs(h[3].K).max()
+
+
+@pytest.mark.mpi
+def test_distributed_solves_equal_serial_solves():
+    """Every level solved on all ranks (COMM_WORLD) equals the same solve on one process (COMM_SELF)."""
+    from petsc4py import PETSc
+
+    study = examples.composite_bar_crack(spacing=0.1, pull="force")
+    K0 = examples.level0_stiffness(study)
+    h = cg.coarsen(study.body, K0, 2, 2, study.problem.nodes_to_keep())
+    for m in range(3):
+        world = solve(h[m], study.problem, PETSc.COMM_WORLD)
+        alone = solve(h[m], study.problem, PETSc.COMM_SELF)
+        assert np.abs(world.u - alone.u).max() <= 1e-12 * np.abs(alone.u).max()
+        for name in alone.forces:
+            assert np.allclose(world.forces[name], alone.forces[name], rtol=1e-12, atol=1e-12 * 1e3)
