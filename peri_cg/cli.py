@@ -270,12 +270,14 @@ def cmd_check(args) -> int:
     loaded = scene.load(args.scene)
     runner = pipeline.Runner(loaded, args.out)
     model = scene.build(loaded)
+    keep = runner.keep_nodes(model)
+    runner.check_outputs(model)
     try:
         from .bonds import components
 
         labels = components(model.body.n_nodes, model.bonds)[1]
         floating = loaded.section("coarsening").get("floating", "keep")
-        sizes = [len(nodes) for nodes, _ in level_nodes(model.body, runner.plan.levels, runner.keep_nodes(model),
+        sizes = [len(nodes) for nodes, _ in level_nodes(model.body, runner.plan.levels, keep,
                                                          labels, model.dof, floating)]
     except scene.SceneError:
         raise

@@ -65,7 +65,8 @@ SCHEMA: dict[str, Any] = {
                  "micromodulus_figure": (dict, False, {"node": (list, True, None)}),
                  "displacement_figure": (dict, False, {"component": (int, False, None)}),
                  "refine": (dict, False, {"region": ((str, dict), True, None), "level": (int, False, None)}),
-                 "vtu": (bool, False, None), "hierarchy_file": (bool, False, None)}, False),
+                 "vtu": (bool, False, None), "hierarchy_file": (bool, False, None),
+                 "stability": ((bool, dict), False, None)}, False),
 }
 
 
@@ -99,14 +100,22 @@ class Scene:
         default = [] if isinstance(SCHEMA[name][0], list) else {}
         return self.data.get(name, default)
 
-    def hierarchy_key(self, keep_nodes: np.ndarray) -> str:
-        """Hash of everything that determines the hierarchy (not outputs or the scene's name)."""
+    def hierarchy_key(self, keep_nodes: np.ndarray, body: Body | None = None) -> str:
+        """Hash of everything that determines the hierarchy (not outputs or the scene's name).
+
+        With `body`, its node coordinates and volumes count too: a mesh or text file named by the
+        scene can change while the scene file does not.
+        """
         from . import __version__
 
         relevant = {k: v for k, v in self.data.items() if k not in ("scene", "outputs")}
         relevant["dimension"] = self.dim
         blob = json.dumps(relevant, sort_keys=True, default=str) + repr(np.asarray(keep_nodes).tolist())
-        return hashlib.sha256((__version__ + blob).encode()).hexdigest()
+        digest = hashlib.sha256((__version__ + blob).encode())
+        if body is not None:
+            for array in (body.points, body.volumes):
+                digest.update(np.ascontiguousarray(array, dtype=float).tobytes())
+        return digest.hexdigest()
 
 
 def _check(value, schema: dict, path: str, source: str):
@@ -363,6 +372,10 @@ def _cracks(scene: Scene, body: Body) -> list:
                 raise scene.error(f"{field}.segment", "needs exactly 2 end points")
             vertices = np.stack([_vector(scene, f"{field}.{kind}[{i}]", v, scene.dim) for i, v in enumerate(value)])
             crack = (bonds_mod.SegmentCrack(*vertices) if kind == "segment" else bonds_mod.PolygonCrack(vertices))
+            try:  # degenerate geometry (zero length, collinear or non-planar vertices) shows on any call
+                crack.cuts(np.zeros((0, scene.dim)), np.zeros((0, scene.dim)))
+            except InputError as error:
+                raise scene.error(f"{field}.{kind}", f"{error}; give the crack a proper extent") from None
         if np.any(vertices.max(axis=0) < lo) or np.any(vertices.min(axis=0) > hi):
             raise scene.error(field, f"lies outside the body (bounding box {lo.tolist()} - {hi.tolist()}); "
                                      f"move it into the body")
@@ -401,6 +414,12 @@ def build(scene: Scene) -> Model:
     kinds = {type(law) for law in materials.values()}
     if len(kinds) > 1:
         raise scene.error("material", "all materials of a scene must use the same law")
+    influences = [table.get("influence", "constant") for table in scene.section("material")]
+    if len(set(influences)) > 1:  # the bond weights w(|xi|) are those of the first material (assemble)
+        j = next(j for j, value in enumerate(influences) if value != influences[0])
+        raise scene.error(f"material[{j}].influence",
+                          f"all materials must use the same influence function, got {influences}; "
+                          f"give each material influence = {influences[0]!r}")
     dof = 1 if kinds == {Diffusion} else scene.dim
 
     horizon = scene.section("horizon")
