@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 
+from .errors import InputError
 from .scene import Model, Scene, SceneError, build
 
 log = logging.getLogger(__name__)
@@ -203,7 +204,12 @@ class Runner:
         for m in range(plan.levels + 1):
             with self.stage(f"solve level {m}", m in plan.solve_levels):
                 if m in plan.solve_levels:
-                    solutions[m] = solve(hierarchy[m], model.problem, self.comm)
+                    try:
+                        solutions[m] = solve(hierarchy[m], model.problem, self.comm)
+                    except SceneError:
+                        raise
+                    except InputError as error:  # e.g. a piece that no displacement condition holds
+                        raise self.scene.error("boundary", str(error)) from None
         self.solutions = solutions
         for lev in hierarchy.levels:
             record = {"level": lev.index, "nodes": lev.n_nodes, "dofs": lev.n_dofs, "built": lev.built,

@@ -49,7 +49,7 @@ SCHEMA: dict[str, Any] = {
                    "shear_modulus": (NUM, False, None), "poisson_ratio": (NUM, False, None),
                    "conductivity": (NUM, False, None), "plane": (str, False, ("stress", "strain")),
                    "density": (NUM, False, None), "region": ((str, dict), False, None),
-                   "influence": (str, False, ("constant", "conical", "inverse")), "id": (int, False, None)}],
+                   "influence": (str, False, ("constant", "conical", "inverse"))}],
                  True),
     "bonds": ({"mixing": (str, False, MIXING)}, False),
     "crack": ([{"point": (list, False, None), "segment": (list, False, None), "polygon": (list, False, None)}],
@@ -338,6 +338,16 @@ def _named_regions(scene: Scene, body: Body) -> dict:
 
 
 def _resolve_region(scene: Scene, field: str, value, body: Body, regions: dict) -> np.ndarray:
+    """Level-0 nodes of a region: "all", a [[region]] name, an inline shape, or { tag = k }: the
+    nodes whose material id in the mesh/text file (gmsh physical group, Peridigm block) is k."""
+    if isinstance(value, dict) and "tag" in value:
+        if set(value) != {"tag"} or not isinstance(value["tag"], int) or isinstance(value["tag"], bool):
+            raise scene.error(field, "a tag region is { tag = <integer> } and nothing else")
+        nodes = np.flatnonzero(body.material == value["tag"])
+        if len(nodes) == 0:
+            raise scene.error(field, f"no node has tag {value['tag']}; the file's tags are "
+                                     f"{np.unique(body.material).tolist()}")
+        return nodes
     if isinstance(value, str):
         if value == "all":
             return np.arange(body.n_nodes)

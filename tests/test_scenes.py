@@ -627,3 +627,18 @@ def test_mpiexec_run_reports_the_serial_numbers(PETSc, tmp_path):
             assert np.abs(np.subtract(p["end_forces"][name], s["end_forces"][name])).max() <= 1e-12 * scale, name
         for key in ("max_rel_displacement_diff", "rel_end_force_diff"):  # relative numbers: same to 1e-12
             assert abs(p[key] - s[key]) <= 1e-12, (key, p[key], s[key])
+
+
+def test_material_by_file_tag(tmp_path):
+    """A Peridigm block id (or gmsh physical group) selects a material with region = { tag = k }."""
+    path = tmp_path / "bar.txt"
+    path.write_text("\n".join(f"{(i + 0.5) * 0.1} 0 0 {1 if i < 10 else 2} 0.1" for i in range(20)))
+    data = {"scene": {"name": "tags", "dimension": 1}, "body": {"kind": "text", "file": str(path)},
+            "horizon": {"factor": 3.015},
+            "material": [{"name": "a", "law": "bond_based", "youngs_modulus": 1.0, "region": {"tag": 1}},
+                         {"name": "b", "law": "bond_based", "youngs_modulus": 2.0, "region": {"tag": 2}}]}
+    model = scene.build(scene.parse(data, str(tmp_path / "s.toml")))
+    assert model.body.material.tolist() == [0] * 10 + [1] * 10
+    data["material"][1]["region"] = {"tag": 7}
+    with pytest.raises(scene.SceneError, match=r"material\[1\]\.region: no node has tag 7"):
+        scene.build(scene.parse(data, str(tmp_path / "s.toml")))
