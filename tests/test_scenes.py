@@ -637,6 +637,8 @@ def test_material_by_file_tag(tmp_path):
             "horizon": {"factor": 3.015},
             "material": [{"name": "a", "law": "bond_based", "youngs_modulus": 1.0, "region": {"tag": 1}},
                          {"name": "b", "law": "bond_based", "youngs_modulus": 2.0, "region": {"tag": 2}}]}
+    from peri_cg import scene
+
     model = scene.build(scene.parse(data, str(tmp_path / "s.toml")))
     assert model.body.material.tolist() == [0] * 10 + [1] * 10
     data["material"][1]["region"] = {"tag": 7}
