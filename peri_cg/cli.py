@@ -29,7 +29,8 @@ from typing import Sequence
 from . import __version__
 
 # Packages PETSc may have been configured with, as (label, name for PETSc.Sys.hasExternalPackage).
-EXTERNAL_PACKAGES = (("MUMPS", "mumps"), ("SuperLU_dist", "superlu_dist"), ("hypre", "hypre"))
+EXTERNAL_PACKAGES = (("MUMPS", "mumps"), ("SuperLU_dist", "superlu_dist"), ("hypre", "hypre"),
+                     ("ScaLAPACK", "scalapack"))
 
 
 # --- argument handling ----------------------------------------------------------------------
@@ -220,7 +221,11 @@ def _add_info(subparsers) -> None:
 def _setup_logging(verbose: bool):
     import logging
 
-    level = logging.INFO if (verbose and _rank() == 0) else logging.WARNING
+    # Progress on rank 0 only; warnings on rank 0 (every rank sees the same ones); errors anywhere.
+    if _rank() == 0:
+        level = logging.INFO if verbose else logging.WARNING
+    else:
+        level = logging.ERROR
     logging.basicConfig(level=level, format="peri-cg: %(message)s")
 
 
@@ -283,7 +288,7 @@ def cmd_check(args) -> int:
         raise
     except Exception as error:
         if type(error).__name__ == "InputError":
-            raise loaded.error("coarsening.levels", str(error)) from None
+            raise loaded.error(pipeline.coarsening_field(str(error)), str(error)) from None
         raise
     _print(f"{args.scene}: ok: {model.body.n_nodes} nodes, {model.bonds.n_bonds} bonds, {model.dof} DOF(s) per "
            f"node, level sizes {sizes}, solves on levels {runner.plan.solve_levels}, "

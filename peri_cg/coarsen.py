@@ -56,6 +56,7 @@ class Level:
     K: sp.csr_matrix | np.ndarray | None
     dof: int
     seconds: float = 0.0
+    pieces: np.ndarray | None = None  # piece (connected component) of each node, from K^0
 
     @property
     def built(self) -> bool:
@@ -204,6 +205,11 @@ class Hierarchy:
         S[free] = -self._factor(fine, m, free).solve(K_fc)
         return S
 
+    def _check_pair(self, m: int, to: int):
+        if not 0 <= to < m < len(self.levels):
+            raise InputError(f"refinement goes from a coarse level m to a finer level: need 0 <= to < m < "
+                             f"{len(self.levels)}, got m={m}, to={to}")
+
     def regional_operator(self, m: int, to: int, region: Region) -> tuple[np.ndarray, np.ndarray]:
         """Rows of the solution operator S (level m -> level `to`) for the nodes in `region`.
 
@@ -212,6 +218,7 @@ class Hierarchy:
         the cached factorization: the cost follows the region, and S_R is exact. Cached per call
         site by the caller; applying it to a coarse solution is one small matrix-vector product.
         """
+        self._check_pair(m, to)
         lf = self[to]
         inside = np.flatnonzero(select(self.body.points[lf.nodes], region))
         if len(inside) == 0:
@@ -240,6 +247,7 @@ class Hierarchy:
         excluded block's inverse decays only about 10x per 0.6 length units on the composite bar,
         so a patch would have to span most of the body to reach round-off.)
         """
+        self._check_pair(m, to)
         lc, lf = self.levels[m], self[to]
         u = np.asarray(u, dtype=float).reshape(lc.n_nodes, lc.dof)
         if region is not None:
@@ -306,7 +314,7 @@ FLOATING = ("keep", "refuse")
 
 
 def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), labels: np.ndarray | None = None,
-                dof: int = 1, floating: str = "keep") -> list[tuple[np.ndarray, np.ndarray]]:
+                dof: int | None = None, floating: str = "keep") -> list[tuple[np.ndarray, np.ndarray]]:
     """(nodes, volumes) of levels 0..`levels`: the node selection alone, no operator.
 
     `labels` (the piece of each node, see pieces.components) enables the floating-piece rule:
@@ -317,6 +325,8 @@ def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), 
     """
     if floating not in FLOATING:
         raise InputError(f"coarsening floating rule {floating!r} is unknown; use one of {list(FLOATING)}")
+    if labels is not None and dof is None:
+        raise InputError("level_nodes: give dof (DOFs per node) with labels: it decides what pins a piece")
     keep = np.unique(np.asarray(keep, dtype=np.int64))
     lattice = lattice_index(body)
     out = [(np.arange(body.n_nodes), body.volumes.copy())]
@@ -358,10 +368,10 @@ def coarsen(body: Body, K0: sp.spmatrix, dof: int, levels: int, keep: Sequence[i
     if K0.shape != (body.n_nodes * dof, body.n_nodes * dof):
         raise InputError(f"K0 has shape {K0.shape}; a body of {body.n_nodes} nodes with {dof} DOFs "
                          f"per node needs {(body.n_nodes * dof,) * 2}")
-    records = [Level(0, np.arange(body.n_nodes), body.volumes.copy(), sp.csr_matrix(K0), dof)]
     labels = pieces.components(K0, dof)[1]
+    records = [Level(0, np.arange(body.n_nodes), body.volumes.copy(), sp.csr_matrix(K0), dof, pieces=labels)]
     for m, (nodes, volumes) in enumerate(level_nodes(body, levels, keep, labels, dof, floating)[1:], start=1):
-        records.append(Level(m, nodes, volumes, None, dof))
+        records.append(Level(m, nodes, volumes, None, dof, pieces=labels[nodes]))
     hierarchy = Hierarchy(body, records, route)
     for m in (range(1, levels + 1) if build is None else build):
         hierarchy[m]

@@ -59,6 +59,13 @@ class Plan:
     stability_warn_only: bool = False
 
 
+def coarsening_field(message: str) -> str:
+    """The [coarsening] key an error of the coarsening is about."""
+    if "piece" in message:
+        return "coarsening.floating"
+    return "coarsening.levels" if "levels" in message else "coarsening"
+
+
 def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool = False) -> Plan:
     """Which stages the scene's outputs need (checked against the coarsening levels)."""
     outputs = scene.section("outputs")
@@ -193,8 +200,8 @@ class Runner:
                 except SceneError:
                     raise
                 except Exception as error:
-                    if type(error).__name__ == "InputError":
-                        raise self.scene.error("coarsening.levels", str(error)) from None
+                    if isinstance(error, InputError):
+                        raise self.scene.error(coarsening_field(str(error)), str(error)) from None
                     raise
             for m in plan.operator_levels:
                 hierarchy[m]

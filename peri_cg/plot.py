@@ -1,11 +1,11 @@
 """Figures with one panel per level (matplotlib, Agg backend), written atomically."""
 from __future__ import annotations
 
-import os
-import tempfile
 from typing import Sequence
 
 import numpy as np
+
+from .io import atomic_write
 
 
 def level_panels(points: Sequence[np.ndarray], values: Sequence[np.ndarray], titles: Sequence[str],
@@ -49,15 +49,8 @@ def level_panels(points: Sequence[np.ndarray], values: Sequence[np.ndarray], tit
         ax.set_aspect("equal")
         ax.tick_params(labelsize=7)
     fig.colorbar(shown, ax=axes[:, 0].tolist(), label=label, shrink=0.8)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=directory, suffix=".png.part")
-    os.close(handle)
     try:
-        fig.savefig(tmp, dpi=130, format="png")
-        os.replace(tmp, path)
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=130, format="png"))
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

@@ -81,7 +81,9 @@ class Problem:
         """InputError if some piece of this level is not held by the displacement conditions."""
         if self.points0 is None:
             return
-        labels = pieces.components(level.K, level.dof)[1]
+        # Pieces are those of level 0 (a Schur complement couples no two pieces); the graph of a dense
+        # coarse K would cost O(n^2) to rebuild.
+        labels = level.pieces if level.pieces is not None else pieces.components(level.K, level.dof)[1]
         fixed, _ = self.constraints(level)
         constrained = np.zeros(level.n_dofs, dtype=bool)
         constrained[fixed] = True
