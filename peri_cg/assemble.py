@@ -27,6 +27,7 @@ import scipy.sparse as sp
 from .body import Body
 from .bonds import Bonds
 from .materials import LPS, BondBased, Diffusion, dofs_per_node, influence, mix, resolve
+from .pieces import rigid_modes_matrix
 
 log = logging.getLogger(__name__)
 
@@ -230,19 +231,5 @@ def rigid_body_modes(points: np.ndarray, dof: int) -> np.ndarray:
 
     For a scalar field (dof = 1) the only mode is the constant. Rotations are about the centroid.
     """
-    n, d = points.shape
-    if dof == 1:
-        modes = [np.ones(n)]
-    else:
-        x = points - points.mean(axis=0)
-        modes = []
-        for a in range(d):
-            t = np.zeros((n, d))
-            t[:, a] = 1.0
-            modes.append(t.ravel())
-        for a, b in ([(0, 1)] if d == 2 else [(0, 1), (1, 2), (0, 2)] if d == 3 else []):
-            r = np.zeros((n, d))
-            r[:, a], r[:, b] = -x[:, b], x[:, a]
-            modes.append(r.ravel())
-    Q, _ = np.linalg.qr(np.stack(modes, axis=1))
+    Q, _ = np.linalg.qr(rigid_modes_matrix(points, dof))
     return Q
