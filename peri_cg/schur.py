@@ -1,14 +1,19 @@
 """Schur complements K_cc - K_cf K_ff^-1 K_fc: MUMPS for sparse K, LAPACK for dense K.
 
 MUMPS computes the Schur complement inside its factorization (ICNTL(19)): PETSc exposes it as
-MatFactorSetSchurIS / MatFactorCreateSchurComplement, which petsc4py 3.18 does not wrap, so the
-two calls go through ctypes into the libpetsc that petsc4py itself loaded. The factorization is
-LU on one process (PETSc.COMM_SELF): in PETSc 3.18 the Cholesky variant gave a wrong Schur
-complement on 2 ranks. Both routes are checked against an independent dense computation in
-tests/test_schur.py.
+MatFactorSetSchurIS / MatFactorGetSchurComplement, which petsc4py 3.18 does not wrap, so the
+calls go through ctypes into the libpetsc that petsc4py itself loaded. The factorization runs on
+one process (PETSc.COMM_SELF) and is MUMPS's symmetric LDL^T by default (PETSc "cholesky" without
+the SPD flag, MUMPS SYM=2): half the flops of LU. MUMPS then returns only the lower triangle of
+the Schur complement (ICNTL(19) = 2; the other half of its buffer is not written), so exactly that
+triangle is read and mirrored; with LU (ICNTL(19) = 3, full matrix) the same triangle is read. (In
+PETSc 3.18 the Cholesky variant gave a wrong Schur complement on 2 ranks; it is never run on more
+than one.) Both routes are checked against an independent dense computation in
+tests/test_coarsen.py; docs/performance.md ("Coarsening") has the measurements behind the choices.
 
 MUMPS's null-pivot detection (ICNTL(24)) is switched on: a singular K_ff (a piece of the body
-that floats free of every retained node) is refused, never factorized silently.
+that floats free of every retained node) is refused, never factorized silently. It needs SYM=2
+(with the SPD flag, SYM=1, MUMPS reports no null pivot), so the matrix is not flagged SPD.
 """
 from __future__ import annotations
 
@@ -23,6 +28,10 @@ import scipy.sparse as sp
 
 log = logging.getLogger(__name__)
 _LIB = None
+# Figures of the latest mumps_schur call, for benchmarks and diagnostics (scripts/bench_coarsen.py):
+# seconds of the whole call, of the MUMPS analysis + factorization ("factor") and of the copy out
+# of the Schur block ("copy"); MUMPS's operation count RINFOG(3) ("flops") and INFOG(29) entries.
+last_stats: dict = {}
 
 
 class SingularBlock(RuntimeError):
@@ -44,8 +53,8 @@ def _libpetsc():
                     break
         name = name or ctypes.util.find_library("petsc_real") or "libpetsc_real.so"
         lib = ctypes.CDLL(name)
-        for fn in ("MatFactorSetSchurIS", "MatFactorCreateSchurComplement", "MatDenseGetArrayRead",
-                   "MatDenseRestoreArrayRead", "MatDestroy", "MatGetSize"):
+        for fn in ("MatFactorSetSchurIS", "MatFactorGetSchurComplement", "MatFactorRestoreSchurComplement",
+                   "MatDenseGetArrayRead", "MatDenseRestoreArrayRead"):
             getattr(lib, fn).restype = ctypes.c_int
         _LIB = lib
     return _LIB
@@ -56,18 +65,40 @@ def _check(code: int, what: str):
         raise RuntimeError(f"PETSc error {code} in {what}")
 
 
-def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor: str = "lu") -> np.ndarray:
-    """Dense Schur complement of sparse K onto the DOFs `keep` (in that order), via MUMPS LU.
+def _mirror_lower(V: np.ndarray, tile: int = 256) -> np.ndarray:
+    """Symmetric S from the row-major view V of MUMPS's column-major Schur buffer (V = S^T).
 
-    Options under `prefix` (e.g. -schur_mat_mumps_icntl_14 50) reach the factorization.
+    Only the lower triangle of S (the upper triangle of V, column >= row) is read: that is all
+    MUMPS writes with ICNTL(19) = 2. One contiguous copy, then the other triangle is filled tile
+    by tile (no full-size temporaries).
+    """
+    m = V.shape[0]
+    S = np.array(V)                       # S now holds S^T: its upper triangle is valid
+    for i0 in range(0, m, tile):
+        i1 = min(i0 + tile, m)
+        for j0 in range(0, i0, tile):
+            S[i0:i1, j0:j0 + tile] = S[j0:j0 + tile, i0:i1].T
+        block = S[i0:i1, i0:i1]
+        lower = np.tril_indices(i1 - i0, -1)
+        block[lower] = block.T[lower]
+    return S
+
+
+def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor: str = "cholesky") -> np.ndarray:
+    """Dense Schur complement of sparse symmetric K onto the DOFs `keep` (in that order), via MUMPS.
+
+    `factor` is "cholesky" (MUMPS LDL^T, SYM=2; the default) or "lu". Options under `prefix`
+    (e.g. -schur_mat_mumps_icntl_14 50) reach the factorization.
     """
     from petsc4py import PETSc
 
+    if factor not in ("cholesky", "lu"):
+        raise ValueError(f"mumps_schur: factor must be 'cholesky' or 'lu', got {factor!r}")
     lib = _libpetsc()
     K = sp.csr_matrix(K)
     K.sort_indices()
     keep = np.asarray(keep, dtype=PETSc.IntType)
-    n = K.shape[0]
+    n, m = K.shape[0], len(keep)
     t0 = time.perf_counter()
     A = PETSc.Mat().createAIJ(K.shape, csr=(K.indptr.astype(PETSc.IntType), K.indices.astype(PETSc.IntType),
                                             K.data), comm=PETSc.COMM_SELF)
@@ -79,38 +110,63 @@ def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor
     pc.setFactorSolverType("mumps")
     pc.setFactorSetUpSolverType()
     F = pc.getFactorMatrix()
+    # A factor created before PCSetFromOptions carries no prefix in PETSc 3.18: give it the PC's,
+    # or -<prefix>mat_mumps_* options would never reach MUMPS.
+    F.setOptionsPrefix(prefix)
     F.setMumpsIcntl(24, 1)  # null pivot detection: a singular K_ff is reported in INFOG(28)
     index_set = PETSc.IS().createGeneral(keep, comm=PETSc.COMM_SELF)
-    _check(lib.MatFactorSetSchurIS(ctypes.c_void_p(F.handle), ctypes.c_void_p(index_set.handle)),
-           "MatFactorSetSchurIS")
-    pc.setFromOptions()
     try:
-        pc.setUp()
-    except PETSc.Error as error:
-        raise RuntimeError(f"MUMPS factorization for the Schur complement failed: INFOG(1) = "
-                           f"{F.getMumpsInfog(1)}, INFOG(2) = {F.getMumpsInfog(2)}") from error
-    null_pivots = F.getMumpsInfog(28)
-    if null_pivots > 0:
-        raise SingularBlock(f"K_ff is singular: MUMPS found {null_pivots} null pivot(s) among the "
-                            f"{n - len(keep)} excluded DOFs; a piece of the body is not held by any "
-                            f"retained node")
-    S_ptr = ctypes.c_void_p()
-    _check(lib.MatFactorCreateSchurComplement(ctypes.c_void_p(F.handle), ctypes.byref(S_ptr), None),
-           "MatFactorCreateSchurComplement")
-    try:
+        _check(lib.MatFactorSetSchurIS(ctypes.c_void_p(F.handle), ctypes.c_void_p(index_set.handle)),
+               "MatFactorSetSchurIS")
+        pc.setFromOptions()
+        t1 = time.perf_counter()
+        try:
+            pc.setUp()
+        except PETSc.Error as error:
+            raise RuntimeError(f"MUMPS factorization for the Schur complement failed: INFOG(1) = "
+                               f"{F.getMumpsInfog(1)}, INFOG(2) = {F.getMumpsInfog(2)}") from error
+        # PCSetUp does not raise when MUMPS itself fails (it only marks the factor): check INFOG(1).
+        if F.getMumpsInfog(1) < 0:
+            raise RuntimeError(f"MUMPS factorization for the Schur complement failed: INFOG(1) = "
+                               f"{F.getMumpsInfog(1)}, INFOG(2) = {F.getMumpsInfog(2)} (-9/-13: memory; "
+                               f"try -{prefix}mat_mumps_icntl_14 100)")
+        t2 = time.perf_counter()
+        null_pivots = F.getMumpsInfog(28)
+        if null_pivots > 0:
+            raise SingularBlock(f"K_ff is singular: MUMPS found {null_pivots} null pivot(s) among the "
+                                f"{n - m} excluded DOFs; a piece of the body is not held by any "
+                                f"retained node")
+        layout = F.getMumpsIcntl(19)
+        if layout not in (2, 3):  # 2: lower triangle by columns, 3: full matrix (both column-major)
+            raise RuntimeError(f"unexpected MUMPS Schur layout ICNTL(19) = {layout}")
+        # Borrow MUMPS's own buffer (MatFactorGetSchurComplement) instead of PETSc's full copy
+        # (MatFactorCreateSchurComplement), and copy it out once.
+        S_ptr = ctypes.c_void_p()
+        _check(lib.MatFactorGetSchurComplement(ctypes.c_void_p(F.handle), ctypes.byref(S_ptr), None),
+               "MatFactorGetSchurComplement")
         values = ctypes.POINTER(ctypes.c_double)()
         _check(lib.MatDenseGetArrayRead(S_ptr, ctypes.byref(values)), "MatDenseGetArrayRead")
-        m = len(keep)
-        # PETSc dense storage is column-major with leading dimension m.
-        S = np.ctypeslib.as_array(values, shape=(m, m)).T.copy()
-        _check(lib.MatDenseRestoreArrayRead(S_ptr, ctypes.byref(values)), "MatDenseRestoreArrayRead")
+        try:
+            # PETSc dense storage is column-major with leading dimension m: as a row-major array it is S^T.
+            S = _mirror_lower(np.ctypeslib.as_array(values, shape=(m, m)))
+        finally:
+            _check(lib.MatDenseRestoreArrayRead(S_ptr, ctypes.byref(values)), "MatDenseRestoreArrayRead")
+            _check(lib.MatFactorRestoreSchurComplement(ctypes.c_void_p(F.handle), ctypes.byref(S_ptr), 0),
+                   "MatFactorRestoreSchurComplement")  # 0: MAT_FACTOR_SCHUR_UNFACTORED
+        t3 = time.perf_counter()
+        last_stats.clear()
+        last_stats.update(seconds=t3 - t0, factor=t2 - t1, copy=t3 - t2, flops=F.getMumpsRinfog(3),
+                          entries=F.getMumpsInfog(29), factor_type=factor, n=n, schur=m)
     finally:
-        lib.MatDestroy(ctypes.byref(S_ptr))
+        # The petsc4py handle F holds its own reference to the factor: without F.destroy() the
+        # MUMPS instance (factors and Schur buffer: ~2 GB at 40,000 DOFs) outlives every call.
         pc.destroy()
+        F.destroy()
         A.destroy()
         index_set.destroy()
-    log.debug("MUMPS Schur complement %d -> %d DOFs in %.3f s", n, len(keep), time.perf_counter() - t0)
-    return 0.5 * (S + S.T)
+    log.debug("MUMPS Schur complement %d -> %d DOFs in %.3f s (factorization %.3f s, %.3g flops)",
+              n, m, last_stats["seconds"], last_stats["factor"], last_stats["flops"])
+    return S
 
 
 # A Cholesky pivot below this fraction of its own diagonal entry marks a null pivot: the pivot of a
@@ -135,13 +191,19 @@ def cholesky(K_ff: np.ndarray, what: str = "K_ff"):
 
 
 def dense_schur(K: np.ndarray, keep: np.ndarray) -> np.ndarray:
-    """Dense Schur complement of dense symmetric K onto `keep` (LAPACK Cholesky of K_ff)."""
+    """Dense Schur complement of dense symmetric K onto `keep` (LAPACK Cholesky of K_ff).
+
+    With K_ff = L L^T and X = L^-1 K_fc (one triangular solve), K_cc - K_cf K_ff^-1 K_fc =
+    K_cc - X^T X (a symmetric rank-k update): fewer flops than two solves and a general product.
+    """
     K = np.asarray(K)
     free = np.setdiff1d(np.arange(K.shape[0]), keep)
     K_ff, K_fc = K[np.ix_(free, free)], K[np.ix_(free, keep)]
-    factor = cholesky(K_ff)
-    S = K[np.ix_(keep, keep)] - K_fc.T @ la.cho_solve(factor, K_fc, check_finite=False)
-    return 0.5 * (S + S.T)
+    L, lower = cholesky(K_ff)
+    X = la.solve_triangular(L, K_fc, lower=lower, check_finite=False, overwrite_b=True)
+    K_cc = K[np.ix_(keep, keep)]
+    # numpy computes X.T @ X with BLAS syrk (exactly symmetric); K_cc is symmetrized as before.
+    return 0.5 * (K_cc + K_cc.T) - X.T @ X
 
 
 def schur(K, keep: np.ndarray) -> np.ndarray:
@@ -184,6 +246,23 @@ class Factor:
                                     f"not held by any retained node")
         else:
             self._cho = cholesky(np.asarray(K))
+
+    def destroy(self):
+        """Free the MUMPS factorization now (it holds the factors, often far more than K)."""
+        if self.sparse and getattr(self, "_ksp", None) is not None:
+            from petsc4py import PETSc
+
+            if not PETSc.Sys.isFinalized():
+                self._ksp.getPC().getFactorMatrix().destroy()
+                self._ksp.destroy()
+                self._A.destroy()
+            self._ksp = self._A = None
+
+    def __del__(self):
+        try:
+            self.destroy()
+        except Exception:  # interpreter shutdown: PETSc may be gone already
+            pass
 
     def solve(self, B: np.ndarray) -> np.ndarray:
         B = np.asarray(B, dtype=float)
