@@ -22,11 +22,11 @@ summary: setup
 test: setup test-serial test-mpi
 
 test-serial:
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --color=no tests
 
 # The distributed checks, each rank running the same tests (DOLFINx style).
 test-mpi:
-	$(MPIEXEC) $(PY) -m pytest -q -p no:cacheprovider -m mpi tests
+	$(MPIEXEC) $(PY) -m pytest -q --color=no -p no:cacheprovider -m mpi tests
 
 bench: setup
 	$(PY) scripts/bench_assembly.py
