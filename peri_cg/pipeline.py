@@ -278,11 +278,18 @@ class Runner:
         from . import stability
         from .assemble import node_constants
 
-        density = node_constants(model.body, model.materials, lambda law: law.density)
+        from .coarsen import aggregate_volumes
+
+        # Lumped mass of each level: masses aggregate to the nearest retained node like volumes,
+        # so total mass is conserved across levels and materials; passed as mass / V^m.
+        mass = node_constants(model.body, model.materials, lambda law: law.density) * model.body.volumes
         for m in range(len(hierarchy)):
             lev = hierarchy[m]
+            if m > 0:
+                below = hierarchy.levels[m - 1]
+                mass = aggregate_volumes(model.body.points[below.nodes], mass, below.nodes, lev.nodes)
             fixed, _ = model.problem.constraints(lev) if model.problem.conditions else (np.zeros(0, int), None)
-            spectrum = stability.level_spectrum(lev, model.body.points, fixed, density[lev.nodes], self.comm)
+            spectrum = stability.level_spectrum(lev, model.body.points, fixed, mass / lev.volumes, self.comm)
             self.levels[m]["stability"] = dataclasses.asdict(spectrum)
             try:
                 found = stability.check(spectrum, self.plan.tolerance if self.plan.invariance else None,
