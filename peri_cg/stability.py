@@ -4,7 +4,11 @@ For a level's K^m (and the pair K^m, M^m with the lumped mass M^m = rho V^m):
 
 * the largest eigenvalue (Krylov-Schur) and the smallest few (shift-and-invert about a small
   negative shift, MUMPS), the numerical nullspace (eigenvalues below NULL_RTOL * lambda_max) and
-  whether it is exactly spanned by the rigid motions of the body's pieces;
+  whether it is exactly spanned by the rigid motions of the body's pieces. At a high stiffness
+  contrast the genuine low modes of the soft material lie below NULL_RTOL * lambda_max too (at
+  1e12 they are below eps * lambda_max); such a direction is not counted as null when its energy is
+  resolved relative to its own diagonal (Rayleigh quotient in the metric diag(K) above NULL_RTOL)
+  and that diagonal is itself well above round-off (> RESOLVED * lambda_max) -- `soft_modes`;
 * the condition number of the constrained problem (the free-free block after the displacement
   conditions), lambda_max / lambda_min, of the block scaled to unit diagonal D^-1/2 K_ff D^-1/2
   (what the scaled direct solves see, and the one that predicts their round-off) and unscaled;
@@ -23,6 +27,7 @@ import dataclasses
 import logging
 
 import numpy as np
+import scipy.linalg as la
 import scipy.sparse as sp
 
 from . import pieces
@@ -31,11 +36,19 @@ from .errors import InputError
 log = logging.getLogger(__name__)
 NULL_RTOL = 1e-10       # |lambda| below this times lambda_max counts as a null eigenvalue
 NEGATIVE_RTOL = 1e-12   # lambda below -this times lambda_max is lost definiteness, not round-off
+# ... unless the nullspace is exactly the rigid motions and lambda is within the null threshold: a
+# coarse level's round-off is relative to the finer operator it was condensed from (a 3D block with
+# a stiff ball, contrast 1e6: level 2 had -7e-4 against lambda_max 5e8, i.e. -1.3e-12, after the
+# ball's stiff interior was condensed away; level 0's lambda_max was 4e13).
 EPS = np.finfo(float).eps
 # cond * eps bounds the relative round-off of a solve; what is seen is far smaller (on the composite
 # bar, 1e-12 against a bound of 1.1e-10), so only a bound this many times the tolerance is
 # "unreachable" (an error); a bound above the tolerance alone is a warning.
 UNREACHABLE = 1e3
+# A diagonal entry (or diag(K)-weight of a direction) below this times lambda_max is round-off
+# itself: such a direction stays null whatever its Rayleigh quotient (a node of a coarse level held
+# only through a mechanism has a round-off diagonal).
+RESOLVED = 100 * EPS
 
 
 class StabilityError(InputError):
@@ -60,6 +73,11 @@ class LevelSpectrum:
     omega_max: float | None
     critical_time_step: float | None
     converged: bool
+    soft_modes: int = 0                          # below NULL_RTOL * lambda_max, but resolved (contrast)
+    lambda_min_scaled: float | None = None       # constrained block scaled to unit diagonal
+    lambda_max_scaled: float | None = None
+    negative_diagonal: int = 0                   # diagonal entries below zero (lost definiteness)
+    rigid_energy: float | None = None            # largest Rayleigh quotient of the rigid motions
 
     @property
     def lambda_min(self) -> float:
@@ -85,8 +103,16 @@ def _eps(A, B, which: str, nev: int, shift: float | None, prefix: str):
     eps.setOptionsPrefix(prefix)
     eps.setOperators(A, B)
     eps.setProblemType(SLEPc.EPS.ProblemType.HEP if B is None else SLEPc.EPS.ProblemType.GHEP)
-    eps.setDimensions(nev=nev, ncv=max(2 * nev + 8, 16))
-    eps.setTolerances(tol=1e-10, max_it=2000)
+    if which == "largest":
+        eps.setDimensions(nev=nev, ncv=max(2 * nev + 8, 16))
+        eps.setTolerances(tol=1e-10, max_it=2000)
+    else:
+        # The rigid motions are a cluster of up to 6 (per piece) numerically equal eigenvalues of
+        # the shift-inverted operator; at tol 1e-10 Krylov-Schur found only 5 of the 6 on a coarse
+        # level of a 3D block (a stiff ball, contrast 1e6), which could hide a mechanism. 1e-12 found
+        # all of them there and on every case of scripts/stress_suite.py.
+        eps.setDimensions(nev=nev, ncv=max(3 * nev + 16, 32))
+        eps.setTolerances(tol=1e-12, max_it=2000)
     if which == "largest":
         eps.setWhichEigenpairs(SLEPc.EPS.Which.LARGEST_REAL)
     else:
@@ -138,7 +164,6 @@ def level_spectrum(level, points0: np.ndarray, constrained: np.ndarray | None = 
     shift = -1e-8 * lambda_max
     small, vectors, ok_small = _eps(A, None, "smallest", nev, shift, "stability_min_")
     null = np.abs(small) <= NULL_RTOL * lambda_max
-    null_dim = int(np.count_nonzero(null))
     # Rigid motions of each piece, orthonormalized: the expected nullspace.
     blocks = []
     for piece in range(n_pieces):
@@ -148,16 +173,25 @@ def level_spectrum(level, points0: np.ndarray, constrained: np.ndarray | None = 
         modes[rows] = pieces.rigid_modes_matrix(points[members], dof)
         blocks.append(modes)
     R, _ = np.linalg.qr(np.concatenate(blocks, axis=1))
-    V = np.stack([vectors[j] for j in np.flatnonzero(null)], axis=1) if null_dim else np.zeros((level.n_dofs, 0))
+    V = np.stack([vectors[j] for j in np.flatnonzero(null)], axis=1) if null.any() else np.zeros((level.n_dofs, 0))
+    V, soft = _without_soft_modes(K, V, lambda_max, R)
+    null_dim = V.shape[1]
     residual = float(np.linalg.norm(V - R @ (R.T @ V))) if null_dim else 0.0
-    rigid = null_dim == expected and residual <= 1e-6 * max(1.0, np.sqrt(null_dim))
+    # The nullspace is the rigid motions when it has their dimension and they are null themselves
+    # (their largest Rayleigh quotient below NULL_RTOL * lambda_max). Comparing the computed null
+    # vectors with R (`residual`) is only as accurate as those vectors: round-off / spectral gap,
+    # 2e-6 at contrast 1e9, O(1) at 1e12.
+    rigid_energy = float(np.linalg.eigvalsh(R.T @ np.asarray(K @ R))[-1]) if R.shape[1] else 0.0
+    rigid = null_dim == expected and abs(rigid_energy) <= NULL_RTOL * lambda_max
     A.destroy()
 
-    lam_min_c = lam_max_c = cond = cond_unscaled = None
+    lam_min_c = lam_max_c = cond = cond_unscaled = low_s = top_s = None
     if constrained is not None and len(constrained):
         free = np.setdiff1d(np.arange(level.n_dofs), constrained)
         K_ff = K[free][:, free] if sp.issparse(K) else K[np.ix_(free, free)]
-        d = 1.0 / np.sqrt(K_ff.diagonal())
+        diagonal = np.asarray(K_ff.diagonal())
+        held = diagonal > 0  # a zero or negative diagonal: no stiffness (or lost definiteness) there
+        d = 1.0 / np.sqrt(np.where(held, diagonal, diagonal.max() if held.any() else 1.0))
         scaled = sp.csr_matrix(sp.diags(d) @ K_ff @ sp.diags(d)) if sp.issparse(K_ff) else K_ff * np.outer(d, d)
         extremes = []
         for name, block in (("", scaled), ("unscaled_", K_ff)):
@@ -167,36 +201,76 @@ def level_spectrum(level, points0: np.ndarray, constrained: np.ndarray | None = 
             extremes.append((float(low_c[0]), float(top_c[-1])))
             B.destroy()
         (low_s, top_s), (lam_min_c, lam_max_c) = extremes
-        cond = top_s / low_s if low_s > NULL_RTOL * top_s else float("inf")
+        cond = top_s / low_s if low_s > NULL_RTOL * top_s and held.all() else float("inf")
         cond_unscaled = lam_max_c / lam_min_c if lam_min_c > 0 else float("inf")
 
     omega = dt = None
     if density is not None:
         mass = np.repeat(density * level.volumes, dof)
         scale = 1.0 / np.sqrt(mass)
-        Ks = K.multiply(np.outer(scale, scale)) if sp.issparse(K) else K * np.outer(scale, scale)
-        C = _petsc_matrix(sp.csr_matrix(Ks) if sp.issparse(K) else Ks, dof, comm)
+        # (sparse: D K D without forming the dense n x n outer product of the scale)
+        Ks = sp.csr_matrix(sp.diags(scale) @ K @ sp.diags(scale)) if sp.issparse(K) else K * np.outer(scale, scale)
+        C = _petsc_matrix(Ks, dof, comm)
         w2, _, _ = _eps(C, None, "largest", 1, None, "stability_omega_")
         omega = float(np.sqrt(w2[-1]))
         dt = 2.0 / omega
         C.destroy()
     return LevelSpectrum(level.index, level.n_dofs, lambda_max, [float(x) for x in small], null_dim, expected,
                          bool(rigid), residual, float(asym), lam_min_c, lam_max_c, cond, cond_unscaled, omega, dt,
-                         bool(ok_top and ok_small))
+                         bool(ok_top and ok_small), soft, low_s, top_s,
+                         int(np.count_nonzero((K.diagonal() if sp.issparse(K) else np.diag(K)) < 0)), rigid_energy)
+
+
+def _without_soft_modes(K, V: np.ndarray, lambda_max: float, R: np.ndarray) -> tuple[np.ndarray, int]:
+    """Orthonormal basis of the null directions among the columns of V (eigenvectors below
+    NULL_RTOL * lambda_max), and how many were dropped as resolved soft modes (see the module
+    docstring): Rayleigh-Ritz in the metric W = V^T diag(K) V. A direction close to the rigid
+    motions R is never dropped: on a coarse level its round-off energy is relative to the finer
+    operator it was condensed from and can pass NULL_RTOL there (a 128 x 32 plate with a stiff disc
+    at contrast 1e6, level 4: lambda_max 1.5e9 against 2.8e14 on level 3)."""
+    if V.shape[1] == 0:
+        return V, 0
+    V, _ = np.linalg.qr(V)
+    diag = np.abs(K.diagonal() if sp.issparse(K) else np.diag(K))
+    G = V.T @ np.asarray(K @ V)
+    G = 0.5 * (G + G.T)
+    W = V.T @ (diag[:, None] * V)
+    W = 0.5 * (W + W.T)
+    floor = RESOLVED * lambda_max
+    _, Y = la.eigh(G, W + floor * np.eye(len(W)))
+    Y /= np.linalg.norm(Y, axis=0)
+    weight = np.einsum("ij,ij->j", Y, W @ Y)
+    rayleigh = np.einsum("ij,ij->j", Y, G @ Y) / np.maximum(weight, floor)
+    directions = V @ Y
+    rigid_distance = np.linalg.norm(directions - R @ (R.T @ directions), axis=0)
+    soft = (rayleigh > NULL_RTOL) & (weight > floor) & (rigid_distance > 0.5)
+    basis, _ = np.linalg.qr(V @ Y[:, ~soft]) if (~soft).any() else (V[:, :0], None)
+    return basis, int(np.count_nonzero(soft))
 
 
 def check(spectrum: LevelSpectrum, tolerance: float | None = None, warn_only: bool = False) -> list[str]:
     """Problems found in a level's spectrum, as messages; raises StabilityError unless warn_only."""
     problems, notes = [], []  # notes are warnings only
     m = spectrum.level
-    if spectrum.lambda_min < -NEGATIVE_RTOL * spectrum.lambda_max:
+    negative = spectrum.lambda_min < -NEGATIVE_RTOL * spectrum.lambda_max
+    if negative and spectrum.nullspace_is_rigid and spectrum.lambda_min >= -NULL_RTOL * spectrum.lambda_max:
+        negative = False  # a rigid (null) mode's round-off, see NEGATIVE_RTOL
+    if negative:
         problems.append(f"level {m} lost definiteness: smallest eigenvalue {spectrum.lambda_min:.3e} against "
                         f"largest {spectrum.lambda_max:.3e}; likely cause: round-off in the Schur complement "
                         f"(stiffness contrast or near-incompressible LPS); try route 'direct' or fewer levels")
+    if spectrum.negative_diagonal:
+        problems.append(f"level {m} lost definiteness: {spectrum.negative_diagonal} negative diagonal entries; "
+                        f"likely cause: round-off in the Schur complement of a part held only through a "
+                        f"mechanism (a crack leaving a single bond, a horizon below about 2 spacings)")
     if spectrum.condition_constrained is not None and not np.isfinite(spectrum.condition_constrained):
+        scaled = (f", {spectrum.lambda_min_scaled:.1e} of {spectrum.lambda_max_scaled:.1e} scaled to unit diagonal"
+                  if spectrum.lambda_min_scaled is not None else "")
         problems.append(f"level {m}: the constrained problem is singular (smallest eigenvalue "
-                        f"{spectrum.lambda_min_constrained:.3e}); likely cause: a piece held by no displacement "
-                        f"condition, or a mechanism (a horizon below about 2 spacings)")
+                        f"{spectrum.lambda_min_constrained:.3e}{scaled}); likely cause: a piece held by no "
+                        f"displacement condition, a mechanism (a horizon below about 2 spacings), or a stiff part "
+                        f"held only through much softer material (scaled condition number above "
+                        f"{1 / NULL_RTOL:.0e})")
     elif tolerance is not None and spectrum.condition_constrained is not None and (
             spectrum.condition_constrained * EPS > UNREACHABLE * tolerance):
         problems.append(f"level {m}: condition number {spectrum.condition_constrained:.2e} makes the requested "
@@ -210,6 +284,15 @@ def check(spectrum: LevelSpectrum, tolerance: float | None = None, warn_only: bo
     if spectrum.nullspace_dim > spectrum.expected_nullspace_dim:
         problems.append(f"level {m}: {spectrum.nullspace_dim} null eigenvalues but the rigid motions of its pieces "
                         f"give {spectrum.expected_nullspace_dim}; likely cause: a zero-energy mechanism")
+    if spectrum.nullspace_dim < spectrum.expected_nullspace_dim:
+        if spectrum.rigid_energy is not None and spectrum.rigid_energy > NULL_RTOL * spectrum.lambda_max:
+            notes.append(f"level {m}: its rigid motions are not null: Rayleigh quotient up to "
+                         f"{spectrum.rigid_energy / spectrum.lambda_max:.1e} of lambda_max, above {NULL_RTOL:.0e}; "
+                         f"likely cause: round-off in this level's Schur complement (stiffness contrast)")
+        else:
+            notes.append(f"level {m}: the eigensolver found {spectrum.nullspace_dim} null eigenvalues for the "
+                         f"{spectrum.expected_nullspace_dim} rigid motions of its pieces (it missed copies of a "
+                         f"multiple eigenvalue), so a mechanism could hide; rerun with -stability_min_eps_tol 1e-14")
     for text in problems + notes:
         log.warning("%s", text)
     if problems and not warn_only:
