@@ -299,7 +299,8 @@ def aggregate_volumes(points_fine: np.ndarray, volumes_fine: np.ndarray, fine_no
                       coarse_nodes: np.ndarray) -> np.ndarray:
     """Each fine node's volume goes to its nearest coarse node; ties go to the lower node index."""
     coarse_pos = np.searchsorted(fine_nodes, coarse_nodes)
-    tree = cKDTree(points_fine[coarse_pos])
+    points_fine = points_fine - points_fine.min(axis=0)  # distances exact to round-off of the body's size,
+    tree = cKDTree(points_fine[coarse_pos])               # not of its position (ties must stay ties)
     k = min(8, len(coarse_nodes))
     dist, idx = tree.query(points_fine, k=k)
     dist, idx = dist.reshape(len(points_fine), k), idx.reshape(len(points_fine), k)

@@ -30,6 +30,7 @@ import scipy.sparse as sp
 from . import pieces
 from .coarsen import Level
 from .errors import InputError
+from .schur import SingularBlock, cholesky
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,7 +153,7 @@ def _sparse_system(K, f, fixed, values, n_dofs, dof, comm):
 
     first, stop = pp.node_range(n_dofs // dof, comm)
     A = pp.matrix_from_rows(sp.csr_matrix(K)[first * dof:stop * dof], n_dofs, dof, comm)
-    A.setOption(PETSc.Mat.Option.SPD, True)
+    # Not flagged SPD: MUMPS then factors LDL^T (SYM=2), the variant that reports null pivots.
     x_full = np.zeros(n_dofs)
     x_full[fixed] = values
     b, x = pp.vector(A, f), pp.vector(A, x_full)
@@ -173,10 +174,21 @@ def _dense_system(K, f, fixed, values, n_dofs, comm):
     from . import petsc as pp
 
     free = np.setdiff1d(np.arange(n_dofs), fixed)
-    scale = 1.0 / np.sqrt(np.diag(K)[free])
+    diagonal = np.diag(K)[free]
+    if not np.all(diagonal > 0):
+        raise SingularSystem(f"{np.count_nonzero(~(diagonal > 0))} free DOFs have no positive stiffness")
+    scale = 1.0 / np.sqrt(diagonal)
     rhs = scale * (f[free] - K[np.ix_(free, fixed)] @ values)
+    scaled = scale[:, None] * K[np.ix_(free, free)] * scale[None, :]
+    # Dense Cholesky (LAPACK/ScaLAPACK) takes any positive pivot: look at the pivots first (an O(n^3)
+    # pass of its own, like the solve), so that a mechanism or a piece held by a single bond is
+    # refused rather than solved into round-off.
+    try:
+        cholesky(scaled, "the constrained coarse matrix")
+    except SingularBlock:
+        raise SingularSystem("null pivots in the dense Cholesky") from None
     first, stop = pp.node_range(len(free), comm)
-    local = np.asfortranarray(scale[first:stop, None] * K[free[first:stop]][:, free] * scale[None, :])
+    local = np.asfortranarray(scaled[first:stop])
     A = PETSc.Mat().createDense(((stop - first, len(free)), (stop - first, len(free))), array=local, comm=comm)
     A.assemble()
     solver = "petsc"
@@ -196,6 +208,16 @@ def _dense_system(K, f, fixed, values, n_dofs, comm):
         return u
 
     return A, b, x, solver, full
+
+
+class SingularSystem(InputError):
+    """The constrained problem of a level is singular: the solve is refused."""
+
+
+def _singular(index: int, detail: str) -> SingularSystem:
+    return SingularSystem(f"level {index}: the constrained problem is singular ({detail}); likely cause: a "
+                          f"zero-energy mechanism (a horizon below about 2 spacings, a part held by a single "
+                          f"bond) or a piece held by no displacement condition")
 
 
 def _check_converged(ksp, index: int, prefix: str):
@@ -225,7 +247,10 @@ def solve(level: Level, problem: Problem, comm=None, prefix: str = "solve_",
     if sp.issparse(level.K):
         A, b, x, solver, gather = _sparse_system(level.K, f, fixed, values, level.n_dofs, level.dof, comm)
     else:
-        A, b, x, solver, gather = _dense_system(level.K, f, fixed, values, level.n_dofs, comm)
+        try:
+            A, b, x, solver, gather = _dense_system(level.K, f, fixed, values, level.n_dofs, comm)
+        except SingularSystem as error:
+            raise _singular(level.index, str(error)) from None
     ksp = PETSc.KSP().create(comm)
     ksp.setOptionsPrefix(prefix)
     ksp.setOperators(A)
@@ -234,6 +259,17 @@ def solve(level: Level, problem: Problem, comm=None, prefix: str = "solve_",
     pc.setType("cholesky")
     pc.setFactorSolverType(solver)
     ksp.setFromOptions()
+    if pc.getType() in ("cholesky", "lu") and pc.getFactorSolverType() == "mumps":
+        pc.setFactorSetUpSolverType()
+        pc.getFactorMatrix().setMumpsIcntl(24, 1)  # null-pivot detection, reported in INFOG(28)
+    try:
+        ksp.setUp()
+    except PETSc.Error as error:
+        raise _singular(level.index, f"the factorization failed ({error})") from None
+    if pc.getType() in ("cholesky", "lu") and pc.getFactorSolverType() == "mumps":
+        null_pivots = pc.getFactorMatrix().getMumpsInfog(28)
+        if null_pivots > 0:
+            raise _singular(level.index, f"MUMPS found {null_pivots} null pivot(s)")
     ksp.solve(b, x)
     _check_converged(ksp, level.index, prefix)
     # Iterative refinement reuses the factorization: x += A^-1 (b - A x).

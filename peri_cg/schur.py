@@ -34,6 +34,10 @@ _LIB = None
 last_stats: dict = {}
 
 
+SINGULAR_CAUSE = ("a piece of the body not held by any retained node, or a zero-energy mechanism (a horizon "
+                  "below about 2 spacings, a part held by a single bond)")
+
+
 class SingularBlock(RuntimeError):
     """K_ff is singular: some excluded DOFs are not held by any retained DOF."""
 
@@ -134,8 +138,7 @@ def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor
         null_pivots = F.getMumpsInfog(28)
         if null_pivots > 0:
             raise SingularBlock(f"K_ff is singular: MUMPS found {null_pivots} null pivot(s) among the "
-                                f"{n - m} excluded DOFs; a piece of the body is not held by any "
-                                f"retained node")
+                                f"{n - m} excluded DOFs; likely cause: {SINGULAR_CAUSE}")
         layout = F.getMumpsIcntl(19)
         if layout not in (2, 3):  # 2: lower triangle by columns, 3: full matrix (both column-major)
             raise RuntimeError(f"unexpected MUMPS Schur layout ICNTL(19) = {layout}")
@@ -184,9 +187,8 @@ def cholesky(K_ff: np.ndarray, what: str = "K_ff"):
         pivots = np.diag(factor[0]) ** 2 / np.diag(K_ff)
         n_null = int(np.count_nonzero(pivots < NULL_PIVOT))
     if factor is None or n_null:
-        raise SingularBlock(f"{what} ({K_ff.shape[0]} excluded DOFs) is singular"
-                            + (f" ({n_null} null pivot(s))" if factor is not None else "")
-                            + ": a piece of the body is not held by any retained node")
+        detail = f"{n_null} null pivot(s)" if factor is not None else "a non-positive pivot"
+        raise SingularBlock(f"{what} ({K_ff.shape[0]} DOFs) is singular ({detail}); likely cause: {SINGULAR_CAUSE}")
     return factor
 
 
@@ -242,8 +244,7 @@ class Factor:
             self._ksp.setUp()
             null_pivots = pc.getFactorMatrix().getMumpsInfog(28)
             if null_pivots > 0:
-                raise SingularBlock(f"K_ff is singular ({null_pivots} null pivots): a piece of the body is "
-                                    f"not held by any retained node")
+                raise SingularBlock(f"K_ff is singular ({null_pivots} null pivot(s)); likely cause: {SINGULAR_CAUSE}")
         else:
             self._cho = cholesky(np.asarray(K))
 
