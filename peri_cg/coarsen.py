@@ -304,7 +304,9 @@ def aggregate_volumes(points_fine: np.ndarray, volumes_fine: np.ndarray, fine_no
     k = min(8, len(coarse_nodes))
     dist, idx = tree.query(points_fine, k=k)
     dist, idx = dist.reshape(len(points_fine), k), idx.reshape(len(points_fine), k)
-    tied = dist <= dist[:, :1] * (1 + 1e-9) + 1e-300
+    # Ties within 1e-7 of the node spacing: positions far from the origin carry round-off of order
+    # eps * |x|, which must not decide a tie.
+    tied = dist <= dist[:, :1] + 1e-7 * np.median(dist[:, -1])
     candidates = np.where(tied, coarse_nodes[idx], np.iinfo(np.int64).max)
     owner = np.argmin(candidates, axis=1)
     target = idx[np.arange(len(points_fine)), owner]

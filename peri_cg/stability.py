@@ -85,12 +85,25 @@ class LevelSpectrum:
 
 
 def _petsc_matrix(K, dof: int, comm):
+    """AIJ for a sparse K; a dense K stays dense (SEQDENSE, or ScaLAPACK on several ranks), whose
+    products are BLAS calls and whose shift-and-invert factorization is LAPACK/ScaLAPACK."""
+    from petsc4py import PETSc
+
     from . import petsc as pp
 
     n = K.shape[0]
     first, stop = pp.node_range(n // dof, comm)
-    rows = sp.csr_matrix(K[first * dof:stop * dof]) if not sp.issparse(K) else sp.csr_matrix(K)[first * dof:stop * dof]
-    return pp.matrix_from_rows(rows, n, dof, comm)
+    if sp.issparse(K):
+        return pp.matrix_from_rows(sp.csr_matrix(K)[first * dof:stop * dof], n, dof, comm)
+    local = np.asfortranarray(K[first * dof:stop * dof])
+    A = PETSc.Mat().createDense(((len(local), n), (len(local), n)), array=local, comm=comm)
+    A.assemble()
+    return A.convert("scalapack", out=PETSc.Mat()) if comm.getSize() > 1 else A
+
+
+def _factor_solver(A) -> str:
+    kind = A.getType()
+    return "mumps" if "aij" in kind else ("scalapack" if kind == "scalapack" else "petsc")
 
 
 def _eps(A, B, which: str, nev: int, shift: float | None, prefix: str):
@@ -125,7 +138,7 @@ def _eps(A, B, which: str, nev: int, shift: float | None, prefix: str):
         ksp.setType("preonly")
         pc = ksp.getPC()
         pc.setType("lu")
-        pc.setFactorSolverType("mumps")
+        pc.setFactorSolverType(_factor_solver(A))
     eps.setFromOptions()
     eps.solve()
     n_conv = eps.getConverged()
