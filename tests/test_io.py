@@ -18,6 +18,8 @@ import peri_cg as pc
 from peri_cg import io
 from peri_cg.coarsen import coarsen
 
+TESTS = os.path.dirname(os.path.abspath(__file__))  # for subprocesses: dying_writer
+
 KEY = "3f2a" * 16
 OTHER_KEY = "9b1c" * 16
 REPO = Path(__file__).resolve().parents[1]
@@ -262,33 +264,17 @@ def test_sigkill_during_save_hierarchy(saved, tmp_path, previous):
         target.parent.mkdir()
         target.write_bytes(source.read_bytes())
     result = run_python(f"""
-        import os, signal
-        import numpy as np
+        import sys
         import peri_cg as pc
         from peri_cg import io
 
         body = pc.grid([1.6, 0.8], 0.1)
         h = io.load_hierarchy({str(source)!r}, {KEY!r}, body)
         h.route = "level"  # a different archive from the previous one
-        limit = {source.stat().st_size // 2}
+        sys.path.insert(0, {TESTS!r})
+        from dying_writer import kill_savez_after
 
-        class Dying:
-            "The file np.savez writes to: SIGKILL once half of the archive's bytes are out."
-            def __init__(self, f):
-                self.f, self.written = f, 0
-            def write(self, b):
-                b = bytes(b)
-                if self.written + len(b) > limit:
-                    self.f.write(b[:limit - self.written])
-                    self.f.flush()
-                    os.kill(os.getpid(), signal.SIGKILL)
-                self.written += len(b)
-                return self.f.write(b)
-            def __getattr__(self, name):
-                return getattr(self.f, name)
-
-        real_savez = np.savez
-        np.savez = lambda f, **arrays: real_savez(Dying(f), **arrays)
+        kill_savez_after({source.stat().st_size // 2})  # SIGKILL halfway through the archive
         io.save_hierarchy({str(target)!r}, h, {KEY!r})
     """)
     assert result.returncode == -signal.SIGKILL, result.stderr

@@ -479,29 +479,12 @@ def test_cache_follows_the_mesh_file_not_only_its_name(tmp_path):
 
 
 KILL_DURING_SAVE = """
-    import os, signal, sys
-    import numpy as np
+    import sys
+    sys.path.insert(0, sys.argv[3])
+    from dying_writer import kill_savez_after
     from peri_cg import cli
 
-    limit = 20000  # bytes of the archive that reach the disk before the process dies
-
-    class Dying:
-        "The file np.savez writes hierarchy.npz to: SIGKILL once `limit` bytes are out."
-        def __init__(self, f):
-            self.f, self.written = f, 0
-        def write(self, b):
-            b = bytes(b)
-            if self.written + len(b) > limit:
-                self.f.write(b[:limit - self.written])
-                self.f.flush()
-                os.kill(os.getpid(), signal.SIGKILL)
-            self.written += len(b)
-            return self.f.write(b)
-        def __getattr__(self, name):
-            return getattr(self.f, name)
-
-    real_savez = np.savez
-    np.savez = lambda f, **arrays: real_savez(Dying(f), **arrays)
+    kill_savez_after(20000)  # bytes of hierarchy.npz that reach the disk before the process dies
     sys.exit(cli.main(["run", sys.argv[1], "--out", sys.argv[2], "--quiet"]))
 """
 
@@ -544,7 +527,8 @@ def test_sigkill_while_writing_the_cache_leaves_no_truncated_file(tmp_path, prev
         old_report = (out / "report.json").read_text()
         old_cache = (out / "hierarchy.npz").read_bytes()
     path = write_scene(tmp_path, data)
-    result = subprocess.run([sys.executable, "-c", textwrap.dedent(KILL_DURING_SAVE), str(path), str(out)],
+    result = subprocess.run([sys.executable, "-c", textwrap.dedent(KILL_DURING_SAVE), str(path), str(out),
+                             str(Path(__file__).resolve().parent)],
                             capture_output=True, text=True, timeout=120, cwd=REPO, env=clean_env())
     assert result.returncode == -signal.SIGKILL, result.stderr
     strays = [p for p in out.iterdir() if p.name.endswith(".part")]
