@@ -48,6 +48,7 @@ class Level:
     K        level-m stiffness: scipy CSR at level 0, dense ndarray above; None until built
     dof      DOFs per node
     seconds  time to build this level's operator
+    pieces   the piece (connected component of K^0's graph) of each node
     """
 
     index: int
@@ -124,6 +125,10 @@ class Hierarchy:
         self.levels = levels
         self.route = route
         self._factors: dict = {}
+        if levels[0].pieces is None:  # e.g. a hierarchy read back from a cache file
+            labels = pieces.components(levels[0].K, levels[0].dof)[1]
+            for level in levels:
+                level.pieces = labels[level.nodes]
         self.counts = {"schur_from_level0": 0, "schur_from_dense": 0, "solution_operators": 0,
                        "factorizations": 0}
 

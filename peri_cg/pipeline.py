@@ -29,6 +29,7 @@ import time
 import numpy as np
 
 from .errors import InputError
+from .schur import SingularBlock
 from .scene import Model, Scene, SceneError, build
 
 log = logging.getLogger(__name__)
@@ -97,7 +98,10 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
         refine = dict(refine, level=source)
     stability = outputs.get("stability", False)
     if isinstance(stability, dict):
-        stability, warn_only = True, bool(stability.get("warn_only", False))
+        unknown = sorted(set(stability) - {"warn_only"})
+        if unknown or not isinstance(stability.get("warn_only", False), bool):
+            raise scene.error("outputs.stability", f"is true/false or {{ warn_only = true/false }}, got {stability!r}")
+        stability, warn_only = True, stability.get("warn_only", False)
     else:
         stability, warn_only = bool(stability), False
     operators = set(solve) | (set(range(levels + 1)) if figure is not None or stability else set())
@@ -177,7 +181,7 @@ class Runner:
         keep = self.keep_nodes(model)
         self.check_outputs(model)
         key = self.scene.hierarchy_key(keep, model.body)
-        cache = os.path.join(plan.out_dir, "hierarchy.npz")
+        cache = os.path.join(plan.out_dir, io.HIERARCHY_FILE)
         hierarchy = io.load_hierarchy(cache, key, model.body) if plan.hierarchy_file else None
         if hierarchy is not None and len(hierarchy) != plan.levels + 1:
             hierarchy = None
@@ -191,20 +195,21 @@ class Runner:
                 K0 = stiffness(model.body, model.bonds, model.materials, model.mixing)
         missing = not from_cache or any(not hierarchy.levels[m].built for m in plan.operator_levels)
         with self.stage("coarsen", missing, reused):
-            if hierarchy is None:
-                try:
+            try:
+                if hierarchy is None:
                     coarsening = self.scene.section("coarsening")
                     hierarchy = coarsen(model.body, K0, model.dof, plan.levels, keep,
                                         coarsening.get("route", "direct"), build=[],
                                         floating=coarsening.get("floating", "keep"))
-                except SceneError:
-                    raise
-                except Exception as error:
-                    if isinstance(error, InputError):
-                        raise self.scene.error(coarsening_field(str(error)), str(error)) from None
-                    raise
-            for m in plan.operator_levels:
-                hierarchy[m]
+                for m in plan.operator_levels:
+                    hierarchy[m]
+            except SceneError:
+                raise
+            except InputError as error:
+                raise self.scene.error(coarsening_field(str(error)), str(error)) from None
+            except SingularBlock as error:  # K_ff singular: a mechanism or an unheld piece
+                raise self.scene.error("horizon", f"{error}; check the horizon (about 3 spacings) and the "
+                                                  f"cracks, or set coarsening floating = 'keep'") from None
         self.hierarchy = hierarchy
 
         solutions = {}
@@ -259,7 +264,7 @@ class Runner:
         save = plan.hierarchy_file and (not from_cache or grown)
         with self.stage("hierarchy_file", save, reused if plan.hierarchy_file else "not requested by the scene's outputs"):
             if save:
-                self.write("hierarchy.npz", lambda path: io.save_hierarchy(path, hierarchy, key))
+                self.write(io.HIERARCHY_FILE, lambda path: io.save_hierarchy(path, hierarchy, key))
         report = self.report()
         with self.stage("report", True):
             self.write("report.json", lambda path: io.atomic_json(path, report))
@@ -305,7 +310,7 @@ class Runner:
 
         keep = [model.problem.nodes_to_keep()] if model.problem.conditions else []
         for j, name in enumerate(self.scene.section("coarsening").get("keep", [])):
-            if name not in model.regions:
+            if not isinstance(name, str) or name not in model.regions:
                 raise self.scene.error(f"coarsening.keep[{j}]", f"no region named {name!r}; defined regions: "
                                                                 f"{sorted(model.regions)}")
             keep.append(model.regions[name])
@@ -318,7 +323,7 @@ class Runner:
 
     def check_outputs(self, model: Model) -> None:
         """What the outputs ask of the model, checked before any stage computes or writes anything."""
-        from .scene import _resolve_region
+        from .scene import resolve_region
 
         plan = self.plan
         if plan.micromodulus_node is not None and model.body.dim != 2:
@@ -331,7 +336,8 @@ class Runner:
             if model.body.dim != 2:
                 raise self.scene.error("outputs.displacement_figure", "figures are drawn for 2D scenes only")
         if plan.refine is not None:
-            _resolve_region(self.scene, "outputs.refine.region", plan.refine["region"], model.body, model.regions)
+            resolve_region(self.scene, "outputs.refine.region", plan.refine["region"], model.body, model.regions,
+                           model.tags)
 
     def reference_condition(self, model: Model) -> str:
         """The boundary whose force scales the force differences: the largest force."""
@@ -339,10 +345,11 @@ class Runner:
         return max(forces, key=lambda name: np.linalg.norm(forces[name]))
 
     def refine(self, model, hierarchy, solutions):
-        from .scene import _resolve_region
+        from .scene import resolve_region
 
         spec = self.plan.refine
-        region_nodes = _resolve_region(self.scene, "outputs.refine.region", spec["region"], model.body, model.regions)
+        region_nodes = resolve_region(self.scene, "outputs.refine.region", spec["region"], model.body,
+                                      model.regions, model.tags)
         mask = np.zeros(model.body.n_nodes, dtype=bool)
         mask[region_nodes] = True
         m = spec["level"]

@@ -30,7 +30,7 @@ import scipy.sparse as sp
 from . import pieces
 from .coarsen import Level
 from .errors import InputError
-from .schur import SingularBlock, cholesky
+from .schur import SingularBlock, check_mumps, cholesky, mumps_factor
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,8 +145,9 @@ class Solution:
     iterations: int
 
 
-def _sparse_system(K, f, fixed, values, n_dofs, dof, comm):
-    """Level 0: distributed AIJ with the constraints applied in place (block size kept)."""
+def _sparse_system(K, f, fixed, values, n_dofs, dof, comm, points=None):
+    """Level 0: distributed AIJ with the constraints applied in place (block size kept, and the
+    rigid-body near-nullspace attached for -solve_pc_type gamg and friends)."""
     from petsc4py import PETSc
 
     from . import petsc as pp
@@ -160,6 +161,10 @@ def _sparse_system(K, f, fixed, values, n_dofs, dof, comm):
     lo, hi = A.getOwnershipRange()
     own = fixed[(fixed >= lo) & (fixed < hi)]
     A.zeroRowsColumns(own.astype(PETSc.IntType), diag=1.0, x=x, b=b)
+    if points is not None:
+        from .assemble import rigid_body_modes
+
+        A.setNearNullSpace(pp.nullspace(rigid_body_modes(points, dof), A))
     return A, b, x, "mumps", lambda x_vec: pp.gather_vector(x_vec)
 
 
@@ -245,45 +250,48 @@ def solve(level: Level, problem: Problem, comm=None, prefix: str = "solve_",
     f = problem.load(level)
     fixed, values = problem.constraints(level)
     if sp.issparse(level.K):
-        A, b, x, solver, gather = _sparse_system(level.K, f, fixed, values, level.n_dofs, level.dof, comm)
+        points = None if problem.points0 is None else problem.points0[level.nodes]
+        A, b, x, solver, gather = _sparse_system(level.K, f, fixed, values, level.n_dofs, level.dof, comm, points)
     else:
         try:
             A, b, x, solver, gather = _dense_system(level.K, f, fixed, values, level.n_dofs, comm)
         except SingularSystem as error:
             raise _singular(level.index, str(error)) from None
     ksp = PETSc.KSP().create(comm)
-    ksp.setOptionsPrefix(prefix)
-    ksp.setOperators(A)
-    ksp.setType("preonly")
-    pc = ksp.getPC()
-    pc.setType("cholesky")
-    pc.setFactorSolverType(solver)
-    ksp.setFromOptions()
-    if pc.getType() in ("cholesky", "lu") and pc.getFactorSolverType() == "mumps":
-        pc.setFactorSetUpSolverType()
-        pc.getFactorMatrix().setMumpsIcntl(24, 1)  # null-pivot detection, reported in INFOG(28)
     try:
-        ksp.setUp()
-    except PETSc.Error as error:
-        raise _singular(level.index, f"the factorization failed ({error})") from None
-    if pc.getType() in ("cholesky", "lu") and pc.getFactorSolverType() == "mumps":
-        null_pivots = pc.getFactorMatrix().getMumpsInfog(28)
-        if null_pivots > 0:
-            raise _singular(level.index, f"MUMPS found {null_pivots} null pivot(s)")
-    ksp.solve(b, x)
-    _check_converged(ksp, level.index, prefix)
-    # Iterative refinement reuses the factorization: x += A^-1 (b - A x).
-    residual, correction = b.duplicate(), x.duplicate()
-    for _ in range(refinement_steps):
-        A.mult(x, residual)
-        residual.aypx(-1.0, b)
-        ksp.solve(residual, correction)
+        ksp.setOptionsPrefix(prefix)
+        ksp.setOperators(A)
+        ksp.setType("preonly")
+        pc = ksp.getPC()
+        pc.setType("cholesky")
+        pc.setFactorSolverType(solver)
+        ksp.setFromOptions()
+        mumps = pc.getType() in ("cholesky", "lu") and pc.getFactorSolverType() == "mumps"
+        if mumps:
+            F = mumps_factor(pc, prefix)
+        try:
+            ksp.setUp()
+        except PETSc.Error as error:
+            raise _singular(level.index, f"the factorization failed ({error})") from None
+        if mumps:
+            check_mumps(F, "K", prefix, lambda text: _singular(level.index, text))
+        ksp.solve(b, x)
         _check_converged(ksp, level.index, prefix)
-        x.axpy(1.0, correction)
-    u = gather(x)
-    iterations = ksp.getIterationNumber()
-    ksp.destroy()
-    A.destroy()
+        iterations = ksp.getIterationNumber()
+        # Iterative refinement reuses a direct factorization: x += A^-1 (b - A x). (With an
+        # iterative -solve_ksp_type it would be a second full solve, so it is skipped.)
+        if ksp.getType() == "preonly":
+            residual, correction = b.duplicate(), x.duplicate()
+            for _ in range(refinement_steps):
+                A.mult(x, residual)
+                residual.aypx(-1.0, b)
+                ksp.solve(residual, correction)
+                _check_converged(ksp, level.index, prefix)
+                x.axpy(1.0, correction)
+        u = gather(x)
+    finally:
+        ksp.destroy()
+        A.destroy()
     residual = level.K @ u - f
     forces = {}
     for c in problem.conditions:

@@ -113,7 +113,7 @@ class Scene:
         blob = json.dumps(relevant, sort_keys=True, default=str) + repr(np.asarray(keep_nodes).tolist())
         digest = hashlib.sha256((__version__ + blob).encode())
         if body is not None:
-            for array in (body.points, body.volumes):
+            for array in (body.points, body.volumes, body.material):
                 digest.update(np.ascontiguousarray(array, dtype=float).tobytes())
         return digest.hexdigest()
 
@@ -194,7 +194,7 @@ class Model:
     body: Body
     bonds: "bonds_mod.Bonds"
     materials: dict
-    material_names: dict
+    tags: np.ndarray         # material ids of the mesh/text file (all 0 for a grid), before assignment
     mixing: str
     regions: dict            # name -> level-0 node indices
     problem: Any             # problem.Problem
@@ -297,6 +297,8 @@ def _law(scene: Scene, j: int, table: dict):
         if key in table and not table[key] > 0:
             raise scene.error(f"{field}.{key}", f"must be positive, got {table[key]}; moduli, conductivities "
                                                 f"and densities are positive")
+    if law == "bond_based" and "bulk_modulus" in table and scene.dim != 3:
+        raise scene.error(f"{field}.bulk_modulus", "is for 3D bond-based materials; give youngs_modulus in 1D and 2D")
     try:
         if law == "bond_based":
             return BondBased(youngs_modulus=table.get("youngs_modulus"), bulk_modulus=table.get("bulk_modulus"),
@@ -337,16 +339,20 @@ def _named_regions(scene: Scene, body: Body) -> dict:
     return regions
 
 
-def _resolve_region(scene: Scene, field: str, value, body: Body, regions: dict) -> np.ndarray:
+def resolve_region(scene: Scene, field: str, value, body: Body, regions: dict,
+                   tags: np.ndarray | None = None) -> np.ndarray:
     """Level-0 nodes of a region: "all", a [[region]] name, an inline shape, or { tag = k }: the
-    nodes whose material id in the mesh/text file (gmsh physical group, Peridigm block) is k."""
+    nodes whose material id in the mesh/text file (gmsh physical group, Peridigm block) is k
+    (`tags`, the file's ids; by default the body's material ids, which are the file's until
+    `build` assigns the scene's materials)."""
+    tags = body.material if tags is None else tags
     if isinstance(value, dict) and "tag" in value:
         if set(value) != {"tag"} or not isinstance(value["tag"], int) or isinstance(value["tag"], bool):
             raise scene.error(field, "a tag region is { tag = <integer> } and nothing else")
-        nodes = np.flatnonzero(body.material == value["tag"])
+        nodes = np.flatnonzero(tags == value["tag"])
         if len(nodes) == 0:
             raise scene.error(field, f"no node has tag {value['tag']}; the file's tags are "
-                                     f"{np.unique(body.material).tolist()}")
+                                     f"{np.unique(tags).tolist()}")
         return nodes
     if isinstance(value, str):
         if value == "all":
@@ -403,12 +409,11 @@ def build(scene: Scene) -> Model:
     regions = _named_regions(scene, body)
 
     # Materials: later entries win where regions overlap; ids follow the order of [[material]].
-    materials, names, assignments = {}, {}, []
+    materials, assignments = {}, []
     for j, table in enumerate(scene.section("material")):
         materials[j] = _law(scene, j, table)
-        names[j] = table["name"]
         region = table.get("region", "all")
-        nodes = _resolve_region(scene, f"material[{j}].region", region, body, regions)
+        nodes = resolve_region(scene, f"material[{j}].region", region, body, regions)
         assignments.append(nodes)
     if not materials:
         raise scene.error("material", "no [[material]] given; add at least one")
@@ -420,6 +425,7 @@ def build(scene: Scene) -> Model:
     if not covered.all():
         raise scene.error("material", f"{np.count_nonzero(~covered)} nodes have no material; give the first "
                                       f"material region = 'all'")
+    tags = body.material
     body = dataclasses.replace(body, material=material)
     kinds = {type(law) for law in materials.values()}
     if len(kinds) > 1:
@@ -449,7 +455,7 @@ def build(scene: Scene) -> Model:
     for j, table in enumerate(scene.section("boundary")):
         field = f"boundary[{j}]"
         name = table["region"]
-        nodes = _resolve_region(scene, f"{field}.region", name, body, regions)
+        nodes = resolve_region(scene, f"{field}.region", name, body, regions)
         given = [k for k in ("displacement", "force", "force_density") if k in table]
         if len(given) != 1:
             raise scene.error(field, f"give exactly one of displacement, force or force_density, got {given}")
@@ -471,4 +477,4 @@ def build(scene: Scene) -> Model:
     except InputError as error:
         raise scene.error("boundary", str(error)) from None
     mixing = scene.section("bonds").get("mixing", "harmonic")
-    return Model(scene, body, bonds, materials, names, mixing, regions, problem, cracks, dof)
+    return Model(scene, body, bonds, materials, tags, mixing, regions, problem, cracks, dof)

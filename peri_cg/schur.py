@@ -3,7 +3,8 @@
 MUMPS computes the Schur complement inside its factorization (ICNTL(19)): PETSc exposes it as
 MatFactorSetSchurIS / MatFactorGetSchurComplement, which petsc4py 3.18 does not wrap, so the
 calls go through ctypes into the libpetsc that petsc4py itself loaded. The factorization runs on
-one process (PETSc.COMM_SELF) and is MUMPS's symmetric LDL^T by default (PETSc "cholesky" without
+PETSc.COMM_SELF (under MPI every rank computes the same Schur complement: time and memory are
+per rank, not shared) and is MUMPS's symmetric LDL^T by default (PETSc "cholesky" without
 the SPD flag, MUMPS SYM=2): half the flops of LU. MUMPS then returns only the lower triangle of
 the Schur complement (ICNTL(19) = 2; the other half of its buffer is not written), so exactly that
 triangle is read and mirrored; with LU (ICNTL(19) = 3, full matrix) the same triangle is read. (In
@@ -64,6 +65,30 @@ def _libpetsc():
     return _LIB
 
 
+def mumps_factor(pc, prefix: str):
+    """Create the MUMPS factor of a PC (type and solver already set) with the PC's options prefix
+    (a factor created before PCSetFromOptions carries none in PETSc 3.18, so -<prefix>mat_mumps_*
+    options would never reach MUMPS) and null-pivot detection on (ICNTL(24), INFOG(28))."""
+    pc.setFactorSetUpSolverType()
+    F = pc.getFactorMatrix()
+    F.setOptionsPrefix(prefix)
+    F.setMumpsIcntl(24, 1)
+    return F
+
+
+def check_mumps(F, what: str, prefix: str, singular=None):
+    """Raise if MUMPS failed (PCSetUp does not: it only marks the factor) or found null pivots."""
+    if F.getMumpsInfog(1) < 0:
+        raise RuntimeError(f"MUMPS factorization of {what} failed: INFOG(1) = {F.getMumpsInfog(1)}, INFOG(2) = "
+                           f"{F.getMumpsInfog(2)} (-9/-13: memory; try -{prefix}mat_mumps_icntl_14 100)")
+    null_pivots = F.getMumpsInfog(28)
+    if null_pivots > 0:
+        detail = f"MUMPS found {null_pivots} null pivot(s)"
+        if singular is not None:  # the caller words the error (e.g. a level's constrained problem)
+            raise singular(detail)
+        raise SingularBlock(f"{what} is singular: {detail}; likely cause: {SINGULAR_CAUSE}")
+
+
 def _check(code: int, what: str):
     if code != 0:
         raise RuntimeError(f"PETSc error {code} in {what}")
@@ -112,12 +137,7 @@ def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor
     pc.setOperators(A)
     pc.setType(factor)
     pc.setFactorSolverType("mumps")
-    pc.setFactorSetUpSolverType()
-    F = pc.getFactorMatrix()
-    # A factor created before PCSetFromOptions carries no prefix in PETSc 3.18: give it the PC's,
-    # or -<prefix>mat_mumps_* options would never reach MUMPS.
-    F.setOptionsPrefix(prefix)
-    F.setMumpsIcntl(24, 1)  # null pivot detection: a singular K_ff is reported in INFOG(28)
+    F = mumps_factor(pc, prefix)
     index_set = PETSc.IS().createGeneral(keep, comm=PETSc.COMM_SELF)
     try:
         _check(lib.MatFactorSetSchurIS(ctypes.c_void_p(F.handle), ctypes.c_void_p(index_set.handle)),
@@ -129,16 +149,8 @@ def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor
         except PETSc.Error as error:
             raise RuntimeError(f"MUMPS factorization for the Schur complement failed: INFOG(1) = "
                                f"{F.getMumpsInfog(1)}, INFOG(2) = {F.getMumpsInfog(2)}") from error
-        # PCSetUp does not raise when MUMPS itself fails (it only marks the factor): check INFOG(1).
-        if F.getMumpsInfog(1) < 0:
-            raise RuntimeError(f"MUMPS factorization for the Schur complement failed: INFOG(1) = "
-                               f"{F.getMumpsInfog(1)}, INFOG(2) = {F.getMumpsInfog(2)} (-9/-13: memory; "
-                               f"try -{prefix}mat_mumps_icntl_14 100)")
         t2 = time.perf_counter()
-        null_pivots = F.getMumpsInfog(28)
-        if null_pivots > 0:
-            raise SingularBlock(f"K_ff is singular: MUMPS found {null_pivots} null pivot(s) among the "
-                                f"{n - m} excluded DOFs; likely cause: {SINGULAR_CAUSE}")
+        check_mumps(F, f"K_ff ({n - m} excluded DOFs)", prefix)
         layout = F.getMumpsIcntl(19)
         if layout not in (2, 3):  # 2: lower triangle by columns, 3: full matrix (both column-major)
             raise RuntimeError(f"unexpected MUMPS Schur layout ICNTL(19) = {layout}")
@@ -204,7 +216,7 @@ def dense_schur(K: np.ndarray, keep: np.ndarray) -> np.ndarray:
     L, lower = cholesky(K_ff)
     X = la.solve_triangular(L, K_fc, lower=lower, check_finite=False, overwrite_b=True)
     K_cc = K[np.ix_(keep, keep)]
-    # numpy computes X.T @ X with BLAS syrk (exactly symmetric); K_cc is symmetrized as before.
+    # numpy computes X.T @ X with BLAS syrk (exactly symmetric); K_cc is exactly symmetric.
     return 0.5 * (K_cc + K_cc.T) - X.T @ X
 
 
@@ -238,13 +250,13 @@ class Factor:
             pc = self._ksp.getPC()
             pc.setType("cholesky")
             pc.setFactorSolverType("mumps")
-            pc.setFactorSetUpSolverType()
-            pc.getFactorMatrix().setMumpsIcntl(24, 1)
+            F = mumps_factor(pc, prefix)
             self._ksp.setFromOptions()
-            self._ksp.setUp()
-            null_pivots = pc.getFactorMatrix().getMumpsInfog(28)
-            if null_pivots > 0:
-                raise SingularBlock(f"K_ff is singular ({null_pivots} null pivot(s)); likely cause: {SINGULAR_CAUSE}")
+            try:
+                self._ksp.setUp()
+            except PETSc.Error as error:
+                raise RuntimeError(f"MUMPS factorization of K_ff failed: INFOG(1) = {F.getMumpsInfog(1)}") from error
+            check_mumps(F, f"K_ff ({self.n} DOFs)", prefix)
         else:
             self._cho = cholesky(np.asarray(K))
 

@@ -3,7 +3,7 @@
 For a level's K^m (and the pair K^m, M^m with the lumped mass M^m = rho V^m):
 
 * the largest eigenvalue (Krylov-Schur) and the smallest few (shift-and-invert about a small
-  negative shift, MUMPS), the numerical nullspace (eigenvalues below NULL_RTOL * lambda_max) and
+  negative shift; MUMPS for the sparse level 0, LAPACK/ScaLAPACK for the dense coarse levels), the numerical nullspace (eigenvalues below NULL_RTOL * lambda_max) and
   whether it is exactly spanned by the rigid motions of the body's pieces. At a high stiffness
   contrast the genuine low modes of the soft material lie below NULL_RTOL * lambda_max too (at
   1e12 they are below eps * lambda_max); such a direction is not counted as null when its energy is
@@ -161,7 +161,11 @@ def level_spectrum(level, points0: np.ndarray, constrained: np.ndarray | None = 
     comm = comm or PETSc.COMM_WORLD
     K, dof = level.K, level.dof
     points = points0[level.nodes]
-    n_pieces, labels = pieces.components(K, dof)
+    if level.pieces is not None:  # from K^0: the graph of a dense K would cost O(n^2) memory
+        labels = np.unique(level.pieces, return_inverse=True)[1]
+        n_pieces = int(labels.max()) + 1
+    else:
+        n_pieces, labels = pieces.components(K, dof)
     n_modes = pieces.n_rigid_modes(points.shape[1], dof)
     expected = n_pieces * n_modes
 
@@ -306,8 +310,6 @@ def check(spectrum: LevelSpectrum, tolerance: float | None = None, warn_only: bo
             notes.append(f"level {m}: the eigensolver found {spectrum.nullspace_dim} null eigenvalues for the "
                          f"{spectrum.expected_nullspace_dim} rigid motions of its pieces (it missed copies of a "
                          f"multiple eigenvalue), so a mechanism could hide; rerun with -stability_min_eps_tol 1e-14")
-    for text in problems + notes:
-        log.warning("%s", text)
     if problems and not warn_only:
         raise StabilityError("; ".join(problems))
     return problems + notes

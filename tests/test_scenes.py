@@ -168,6 +168,17 @@ def _figures_then_bad_component(data):
 
 
 # id -> (mutation, field path that must appear, a fix or explanation that must appear)
+def _bulk_modulus_instead(data: dict):
+    """A 2D bond-based material given by its bulk modulus (a 3D-only constant)."""
+    material = data["material"][0]
+    material.pop("youngs_modulus")
+    material["bulk_modulus"] = 1.0e9
+
+
+# The cases of the issue run as a user runs them, `peri-cg run` in a fresh process; the others (and
+# `peri-cg check` of every case) run through cli.main in this process, which is faster.
+IN_PROCESS = {"degenerate-crack", "mixed-influence", "figure-component", "refine-empty"}
+
 BAD = {
     "unknown-key": (lambda d: _rename_key(d, "material", "youngs_modulus", "youngs_modulas"),
                     "material[0].youngs_modulas", "did you mean 'youngs_modulus'"),
@@ -197,12 +208,12 @@ BAD = {
     "figure-component": (_figures_then_bad_component, "outputs.displacement_figure.component", "must be 0..1"),
     "refine-empty": (_set(["outputs", "refine", {"region": {"disc": {"center": [5.0, 5.0], "radius": 0.1}},
                                                  "level": 2}]), "outputs.refine.region", "selects no node"),
+    "bulk-modulus-2d": (_bulk_modulus_instead, "material[0].bulk_modulus", "youngs_modulus"),
+    "keep-not-a-name": (_set(["coarsening", "keep", [{"box": [[0, 0], [1, 1]]}]]), "coarsening.keep[0]",
+                        "no region named"),
+    "stability-table": (_set(["outputs", "stability", {"warnonly": True}]), "outputs.stability", "warn_only"),
 }
-
-
-# The cases of the issue run as a user runs them, `peri-cg run` in a fresh process; the others (and
-# `peri-cg check` of every case) run through cli.main in this process, which is faster.
-IN_PROCESS = {"degenerate-crack", "mixed-influence", "figure-component", "refine-empty"}
+IN_PROCESS |= {"bulk-modulus-2d", "keep-not-a-name", "stability-table"}
 
 
 @pytest.fixture(scope="module")
@@ -628,3 +639,25 @@ def test_material_by_file_tag(tmp_path):
     data["material"][1]["region"] = {"tag": 7}
     with pytest.raises(scene.SceneError, match=r"material\[1\]\.region: no node has tag 7"):
         scene.build(scene.parse(data, str(tmp_path / "s.toml")))
+
+
+def test_mechanism_in_coarsening_is_one_clear_error(tmp_path, capsys):
+    """delta = 1.01 h: K_ff is singular (shear mechanisms): exit 2 with the field, no traceback."""
+    data = base_scene()
+    data["horizon"] = {"factor": 1.01}
+    path = write_scene(tmp_path, data)
+    result = cli_main(capsys, "run", path, "--out", tmp_path / "out", "--quiet")
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert f"peri-cg: error: {path}: horizon: " in result.stderr and "mechanism" in result.stderr
+
+
+def test_tag_regions_in_outputs_use_the_file_tags(tmp_path):
+    from peri_cg import scene
+
+    text = tmp_path / "plate.txt"
+    points = [((i + 0.5) * 0.05, (j + 0.5) * 0.05) for j in range(8) for i in range(16)]
+    text.write_text("\n".join(f"{x} {y} 0 {3 if x < 0.4 else 7} 0.0025" for x, y in points))
+    data = base_scene(refine={"region": {"tag": 7}, "level": 2})
+    data["body"] = {"kind": "text", "file": str(text), "spacing": 0.05}
+    report = run_inprocess(data, tmp_path / "out", str(tmp_path / "s.toml"))
+    assert report["refine"]["nodes"] == 64 and report["refine"]["max_rel_displacement_diff"] < 1e-10
