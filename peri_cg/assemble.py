@@ -19,17 +19,15 @@ sparse sum); its cost, about (d (family size + 1))^2 multiply-adds per family, d
 from __future__ import annotations
 
 import dataclasses
-import logging
 
 import numpy as np
 import scipy.sparse as sp
 
 from .body import Body
 from .bonds import Bonds
-from .materials import LPS, BondBased, Diffusion, dofs_per_node, influence, mix, resolve
+from .materials import LPS, Diffusion, dofs_per_node, influence, mix, resolve
 from .pieces import rigid_modes_matrix
 
-log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -48,10 +46,6 @@ class Directed:
     unit: np.ndarray
     w: np.ndarray
     vk: np.ndarray
-
-    @property
-    def n_undirected(self) -> int:
-        return len(self.i) // 2
 
 
 def _bond_geometry(body: Body, bonds: Bonds, influence_spec) -> tuple[np.ndarray, ...]:

@@ -207,3 +207,8 @@ def grid(extent: Sequence[float], spacing: float, origin: Sequence[float] | None
     volumes = np.full(len(points), spacing**dim * section)
     return Body(points, volumes, np.full(len(points), material, dtype=np.int64),
                 thickness=thickness, area=area, spacing=spacing)
+
+
+def nearest_node(points: np.ndarray, x) -> int:
+    """Index of the point nearest to x (the lowest index on a tie)."""
+    return int(np.argmin(np.linalg.norm(points - np.asarray(x, dtype=float), axis=1)))

@@ -10,7 +10,7 @@ import dataclasses
 import numpy as np
 
 from .assemble import stiffness
-from .body import Body, Box, grid
+from .body import Body, Box, grid, nearest_node  # noqa: F401 (nearest_node: for scripts)
 from .bonds import Bonds, SegmentCrack, cut, find_bonds
 from .materials import BondBased
 from .problem import Displacement, Force, Problem
@@ -52,7 +52,3 @@ def composite_bar_crack(spacing: float = 0.025, length: float = 4.0, height: flo
 
 def level0_stiffness(study: Study):
     return stiffness(study.body, study.bonds, study.materials)
-
-
-def nearest_node(points: np.ndarray, x) -> int:
-    return int(np.argmin(np.linalg.norm(points - np.asarray(x, dtype=float), axis=1)))

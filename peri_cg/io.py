@@ -158,7 +158,7 @@ def write_pvd(path, entries: Iterable[tuple[float, str]]) -> Path:
     root = ET.Element("VTKFile", type="Collection", version="0.1", byte_order="LittleEndian")
     collection = ET.SubElement(root, "Collection")
     for timestep, filename in entries:
-        ET.SubElement(collection, "DataSet", timestep=repr(timestep), group="", part="0", file=str(filename))
+        ET.SubElement(collection, "DataSet", timestep=format(float(timestep), "g"), group="", part="0", file=str(filename))
     ET.indent(root)
     text = '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
     return atomic_text(path, text)

@@ -306,7 +306,7 @@ class Runner:
 
     def keep_nodes(self, model: Model) -> np.ndarray:
         """Nodes kept on every level: boundary sets, coarsening.keep regions, the figure's node."""
-        from .examples import nearest_node
+        from .body import nearest_node
 
         keep = [model.problem.nodes_to_keep()] if model.problem.conditions else []
         for j, name in enumerate(self.scene.section("coarsening").get("keep", [])):
@@ -363,7 +363,7 @@ class Runner:
         return u0
 
     def micromodulus_figure(self, model, hierarchy):
-        from .examples import nearest_node
+        from .body import nearest_node
         from .plot import level_panels
 
         x0 = nearest_node(model.body.points, self.plan.micromodulus_node)
@@ -415,7 +415,7 @@ class Runner:
         self.write("levels.pvd", lambda path: io.write_pvd(path, entries))
 
     def report(self) -> dict:
-        from .cli import environment
+        from .environment import environment
 
         from petsc4py import PETSc
 
