@@ -56,6 +56,17 @@ def matrix_from_rows(local: sp.csr_matrix, n_global: int, block_size: int, comm=
     return A
 
 
+def dense_matrix(local: np.ndarray, n_global: int, comm=None):
+    """Square dense PETSc Mat from this rank's rows: SEQDENSE on one rank (LAPACK), ScaLAPACK on
+    several (petsc4py 3.18's MPIDENSE has no factorization; MATSCALAPACK has LU and Cholesky)."""
+    PETSc = _petsc()
+    comm = comm or world()
+    local = np.asfortranarray(local)
+    A = PETSc.Mat().createDense(((len(local), n_global), (len(local), n_global)), array=local, comm=comm)
+    A.assemble()
+    return A.convert("scalapack", out=PETSc.Mat()) if comm.getSize() > 1 else A
+
+
 def stiffness_matrix(body, bonds, materials, comm=None, mixing: str = "harmonic", mat_type: str = "aij",
                      prefix: str | None = None):
     """Distributed K: each rank assembles the rows of its nodes; block size = DOFs per node.

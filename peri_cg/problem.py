@@ -193,14 +193,11 @@ def _dense_system(K, f, fixed, values, n_dofs, comm):
     except SingularBlock:
         raise SingularSystem("null pivots in the dense Cholesky") from None
     first, stop = pp.node_range(len(free), comm)
-    local = np.asfortranarray(scaled[first:stop])
-    A = PETSc.Mat().createDense(((stop - first, len(free)), (stop - first, len(free))), array=local, comm=comm)
-    A.assemble()
-    solver = "petsc"
+    A = pp.dense_matrix(scaled[first:stop], len(free), comm)
     if comm.getSize() > 1:
-        A = A.convert("scalapack", out=PETSc.Mat())
         solver = "scalapack"
     else:
+        solver = "petsc"
         A.setOption(PETSc.Mat.Option.SPD, True)
     b, x = A.createVecLeft(), A.createVecRight()
     lo, hi = b.getOwnershipRange()

@@ -87,18 +87,13 @@ class LevelSpectrum:
 def _petsc_matrix(K, dof: int, comm):
     """AIJ for a sparse K; a dense K stays dense (SEQDENSE, or ScaLAPACK on several ranks), whose
     products are BLAS calls and whose shift-and-invert factorization is LAPACK/ScaLAPACK."""
-    from petsc4py import PETSc
-
     from . import petsc as pp
 
     n = K.shape[0]
     first, stop = pp.node_range(n // dof, comm)
     if sp.issparse(K):
         return pp.matrix_from_rows(sp.csr_matrix(K)[first * dof:stop * dof], n, dof, comm)
-    local = np.asfortranarray(K[first * dof:stop * dof])
-    A = PETSc.Mat().createDense(((len(local), n), (len(local), n)), array=local, comm=comm)
-    A.assemble()
-    return A.convert("scalapack", out=PETSc.Mat()) if comm.getSize() > 1 else A
+    return pp.dense_matrix(K[first * dof:stop * dof], n, comm)
 
 
 def _factor_solver(A) -> str:
