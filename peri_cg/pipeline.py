@@ -265,8 +265,8 @@ class Runner:
         with self.stage("hierarchy_file", save, reused if plan.hierarchy_file else "not requested by the scene's outputs"):
             if save:
                 self.write(io.HIERARCHY_FILE, lambda path: io.save_hierarchy(path, hierarchy, key))
-        report = self.report()
-        with self.stage("report", True):
+        with self.stage("report", True):  # listed in the report itself, its seconds not yet known
+            report = self.report()
             self.write("report.json", lambda path: io.atomic_json(path, report))
             self.write("report.md", lambda path: io.atomic_text(path, markdown(report)))
         report["stages"] = [dataclasses.asdict(s) for s in self.stages]

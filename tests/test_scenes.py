@@ -292,11 +292,12 @@ def test_report_json_holds_scene_versions_stages_and_levels(full_run):
         assert report["versions"][package], package
     assert report["ranks"] == 1 and isinstance(report["petsc_options"], dict)
     # The stages these outputs need ran, in order; any other stage (e.g. spectra) was skipped with a
-    # reason. The report stage itself is timed after report.json is written: only the returned dict has it.
+    # reason. The report stage is listed too (it ran; its seconds are known only in the returned dict).
     names = [s["name"] for s in report["stages"]]
     assert [name for name in names if name in STAGES] == STAGES
-    assert [s["name"] for s in returned["stages"]] == names + ["report"]
-    for s in report["stages"]:
+    assert names[-1] == "report" and report["stages"][-1]["ran"] is True
+    assert [s["name"] for s in returned["stages"]] == names
+    for s in report["stages"][:-1]:
         if s["name"] in STAGES:
             assert s["ran"] is True and s["reason"] == "" and s["seconds"] >= 0.0, s
         else:
