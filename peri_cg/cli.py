@@ -176,26 +176,12 @@ def cmd_verify(args) -> int:
 @_scene_command
 def cmd_check(args) -> int:
     from . import pipeline, scene
-    from .coarsen import level_nodes
 
     loaded = scene.load(args.scene)
     runner = pipeline.Runner(loaded, args.out)
     model = scene.build(loaded)
-    keep = runner.keep_nodes(model)
     runner.check_outputs(model)
-    try:
-        from .bonds import components
-
-        labels = components(model.body.n_nodes, model.bonds)[1]
-        floating = loaded.section("coarsening").get("floating", "keep")
-        sizes = [len(nodes) for nodes, _ in level_nodes(model.body, runner.plan.levels, keep,
-                                                         labels, model.dof, floating)]
-    except scene.SceneError:
-        raise
-    except Exception as error:
-        if type(error).__name__ == "InputError":
-            raise loaded.error(pipeline.coarsening_field(str(error)), str(error)) from None
-        raise
+    sizes = runner.level_sizes(model)
     _print(f"{args.scene}: ok: {model.body.n_nodes} nodes, {model.bonds.n_bonds} bonds, {model.dof} DOF(s) per "
            f"node, level sizes {sizes}, solves on levels {runner.plan.solve_levels}, "
            f"operators on levels {runner.plan.operator_levels}")

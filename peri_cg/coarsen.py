@@ -181,6 +181,20 @@ class Hierarchy:
 
     __repr__ = summary
 
+    def log_micromodulus(self, x0: int) -> list[np.ndarray]:
+        """log10 |C^m(x, q)| (Frobenius norm of the block) over every node q of each level m, for
+        the level-0 node x0 (kept on every level); NaN where C^m is zero and at q = x itself."""
+        maps = []
+        for m in range(len(self.levels)):
+            level = self[m]
+            x = int(level.local([x0])[0])
+            C = level.micromodulus(x)
+            norm = np.linalg.norm(C.reshape(len(C), -1), axis=1)
+            norm[x] = 0.0  # C(x, x) is not a bond
+            with np.errstate(divide="ignore"):
+                maps.append(np.where(norm > 0, np.log10(norm), np.nan))
+        return maps
+
     def _split(self, fine: int, coarse: int):
         """(retained DOFs, excluded DOFs) of level `coarse` inside level `fine`."""
         lf, lc = self.levels[fine], self.levels[coarse]
@@ -332,7 +346,8 @@ def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), 
     "refuse" it is an InputError naming the piece and its nodes.
     """
     if floating not in FLOATING:
-        raise InputError(f"coarsening floating rule {floating!r} is unknown; use one of {list(FLOATING)}")
+        raise InputError(f"coarsening floating rule {floating!r} is unknown; use one of {list(FLOATING)}",
+                         field="coarsening.floating")
     if labels is not None and dof is None:
         raise InputError("level_nodes: give dof (DOFs per node) with labels: it decides what pins a piece")
     keep = np.unique(np.asarray(keep, dtype=np.int64))
@@ -348,7 +363,7 @@ def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), 
                     raise InputError(f"piece {piece} of the body ({len(whole)} nodes: {whole[:12].tolist()}"
                                      f"{' ...' if len(whole) > 12 else ''}) is not held by the retained nodes of "
                                      f"level {m}, so K_ff would be singular; set coarsening floating = 'keep', "
-                                     f"keep a region in it, or remove the piece")
+                                     f"keep a region in it, or remove the piece", field="coarsening.floating")
                 extra = members[pieces.anchors(body.points[members], dof)]
                 log.info("level %d: piece %d (%d nodes) floats; keeping its nodes %s", m, piece, len(members),
                          extra.tolist())
@@ -356,7 +371,8 @@ def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), 
                 nodes = np.union1d(nodes, extra)
         if len(nodes) == len(below_nodes) or len(nodes) < 2:
             raise InputError(f"the body gives at most {m - 1} coarsening levels (level {m} would have "
-                             f"{len(nodes)} of {len(below_nodes)} nodes); ask for fewer levels")
+                             f"{len(nodes)} of {len(below_nodes)} nodes); ask for fewer levels",
+                             field="coarsening.levels")
         out.append((nodes, aggregate_volumes(body.points[below_nodes], below_volumes, below_nodes, nodes)))
     return out
 
@@ -370,9 +386,10 @@ def coarsen(body: Body, K0: sp.spmatrix, dof: int, levels: int, keep: Sequence[i
     (default: all) and for any other level when first accessed.
     """
     if route not in ROUTES:
-        raise InputError(f"coarsening route {route!r} is unknown; use one of {list(ROUTES)}")
+        raise InputError(f"coarsening route {route!r} is unknown; use one of {list(ROUTES)}",
+                         field="coarsening.route")
     if not isinstance(levels, (int, np.integer)) or levels < 0:
-        raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}")
+        raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
     if K0.shape != (body.n_nodes * dof, body.n_nodes * dof):
         raise InputError(f"K0 has shape {K0.shape}; a body of {body.n_nodes} nodes with {dof} DOFs "
                          f"per node needs {(body.n_nodes * dof,) * 2}")

@@ -7,10 +7,8 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-
 from .assemble import stiffness
-from .body import Body, Box, grid, nearest_node  # noqa: F401 (nearest_node: for scripts)
+from .body import Body, Box, grid
 from .bonds import Bonds, SegmentCrack, cut, find_bonds
 from .materials import BondBased
 from .problem import Displacement, Force, Problem

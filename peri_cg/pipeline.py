@@ -60,13 +60,6 @@ class Plan:
     stability_warn_only: bool = False
 
 
-def coarsening_field(message: str) -> str:
-    """The [coarsening] key an error of the coarsening is about."""
-    if "piece" in message:
-        return "coarsening.floating"
-    return "coarsening.levels" if "levels" in message else "coarsening"
-
-
 def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool = False) -> Plan:
     """Which stages the scene's outputs need (checked against the coarsening levels)."""
     outputs = scene.section("outputs")
@@ -183,8 +176,6 @@ class Runner:
         key = self.scene.hierarchy_key(keep, model.body)
         cache = os.path.join(plan.out_dir, io.HIERARCHY_FILE)
         hierarchy = io.load_hierarchy(cache, key, model.body) if plan.hierarchy_file else None
-        if hierarchy is not None and len(hierarchy) != plan.levels + 1:
-            hierarchy = None
         from_cache = hierarchy is not None
         built_before = {lev.index for lev in hierarchy.levels if lev.built} if from_cache else set()
         reused = f"reused {cache} (same scene content, key {key[:12]})"
@@ -206,7 +197,7 @@ class Runner:
             except SceneError:
                 raise
             except InputError as error:
-                raise self.scene.error(coarsening_field(str(error)), str(error)) from None
+                raise self.scene.error(error.field or "coarsening", str(error)) from None
             except SingularBlock as error:  # K_ff singular: a mechanism or an unheld piece
                 raise self.scene.error("horizon", f"{error}; check the horizon (about 3 spacings) and the "
                                                   f"cracks, or set coarsening floating = 'keep'") from None
@@ -272,6 +263,21 @@ class Runner:
         report["stages"] = [dataclasses.asdict(s) for s in self.stages]
         self.comm.barrier()
         return report
+
+    def level_sizes(self, model: Model) -> list[int]:
+        """Nodes of every level, from the node selection alone (no operator): what `check` reports."""
+        from .bonds import components
+        from .coarsen import level_nodes
+
+        labels = components(model.body.n_nodes, model.bonds)[1]
+        floating = self.scene.section("coarsening").get("floating", "keep")
+        try:
+            selected = level_nodes(model.body, self.plan.levels, self.keep_nodes(model), labels, model.dof, floating)
+        except SceneError:
+            raise
+        except InputError as error:
+            raise self.scene.error(error.field or "coarsening", str(error)) from None
+        return [len(nodes) for nodes, _ in selected]
 
     def warn(self, text: str):
         self.warnings.append(text)
@@ -367,16 +373,8 @@ class Runner:
         from .plot import level_panels
 
         x0 = nearest_node(model.body.points, self.plan.micromodulus_node)
-        values, points = [], []
-        for m in range(len(hierarchy)):
-            lev = hierarchy[m]
-            x = int(lev.local([x0])[0])
-            C = lev.micromodulus(x)
-            norm = np.linalg.norm(C.reshape(len(C), -1), axis=1)
-            norm[x] = 0.0
-            with np.errstate(divide="ignore"):
-                values.append(np.where(norm > 0, np.log10(norm), np.nan))
-            points.append(model.body.points[lev.nodes])
+        values = hierarchy.log_micromodulus(x0)
+        points = [model.body.points[lev.nodes] for lev in hierarchy.levels]
         crack = model.cracks[0] if model.cracks else None
         titles = [f"level {m}: {len(p)} nodes, log10 |C^m(x, .)|" for m, p in enumerate(points)]
         self.write("micromodulus.png", lambda path: level_panels(points, values, titles, path, "log10 |C|",

@@ -250,7 +250,7 @@ def _body(scene: Scene) -> Body:
         if kind == "grid":
             for key in ("extent", "spacing"):
                 if key not in table:
-                    raise scene.error(f"body.{key}", f"missing; a grid body needs extent and spacing")
+                    raise scene.error(f"body.{key}", "missing; a grid body needs extent and spacing")
             extent = _vector(scene, "body.extent", table["extent"], dim)
             origin = _vector(scene, "body.origin", table["origin"], dim) if "origin" in table else None
             body = grid(extent, float(table["spacing"]), origin, thickness=thickness, area=area)

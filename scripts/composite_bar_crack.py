@@ -26,10 +26,10 @@ parser.add_argument("--out", default="out/composite_bar_crack")
 args, petsc_args = parser.parse_known_args()
 petsc4py.init([sys.argv[0]] + petsc_args)
 
-import numpy as np  # noqa: E402
 from petsc4py import PETSc  # noqa: E402
 
 from peri_cg import examples, plot  # noqa: E402
+from peri_cg.body import nearest_node  # noqa: E402
 from peri_cg.study import compare, run_levels, table  # noqa: E402
 
 
@@ -38,7 +38,7 @@ def main():
     study = examples.composite_bar_crack(args.spacing, contrast=args.contrast)
     body = study.body
     # x: a node next to the crack surface (right face, 2/3 up the crack), kept on every level.
-    x_node = examples.nearest_node(body.points, [study.crack.a[0] + 0.5 * args.spacing, 0.2])
+    x_node = nearest_node(body.points, [study.crack.a[0] + 0.5 * args.spacing, 0.2])
     K0 = examples.level0_stiffness(study)
     hierarchy, solutions = run_levels(body, K0, 2, study.problem, args.levels, keep=[x_node], route=args.route)
     results = compare(solutions, hierarchy, "right")
@@ -52,14 +52,7 @@ def main():
             f.write(text + "\n")
         os.replace(os.path.join(args.out, "levels.txt.part"), os.path.join(args.out, "levels.txt"))
         points = [body.points[lev.nodes] for lev in hierarchy.levels]
-        logs = []
-        for lev in hierarchy.levels:
-            x_local = int(lev.local([x_node])[0])
-            C = lev.micromodulus(x_local)
-            norm = np.linalg.norm(C.reshape(len(C), -1), axis=1)
-            norm[x_local] = 0.0  # C(x, x) is not a bond: leave the node itself blank
-            with np.errstate(divide="ignore"):
-                logs.append(np.where(norm > 0, np.log10(norm), np.nan))
+        logs = hierarchy.log_micromodulus(x_node)
         titles = [f"level {lev.index}: {lev.n_nodes} nodes" for lev in hierarchy.levels]
         plot.level_panels(points, logs, [t + ", log10 |C^m(x, .)|" for t in titles],
                           os.path.join(args.out, "micromodulus.png"), "log10 |C| (N/m^6)",

@@ -287,7 +287,6 @@ def run_case(case: Case, log=print) -> dict:
     rec.update(dim=body.dim, nodes=body.n_nodes, dofs=body.n_nodes * problem.dof, note=s.note)
     K0 = pc.stiffness(body, s.bonds, s.materials)
     keep = problem.nodes_to_keep()
-    stage = "coarsen"
     hierarchy = solutions = None
     try:
         hierarchy = coarsen(body, K0, problem.dof, case.levels, keep, case.route, floating=case.floating)

@@ -653,8 +653,6 @@ def test_mechanism_in_coarsening_is_one_clear_error(tmp_path, capsys):
 
 
 def test_tag_regions_in_outputs_use_the_file_tags(tmp_path):
-    from peri_cg import scene
-
     text = tmp_path / "plate.txt"
     points = [((i + 0.5) * 0.05, (j + 0.5) * 0.05) for j in range(8) for i in range(16)]
     text.write_text("\n".join(f"{x} {y} 0 {3 if x < 0.4 else 7} 0.0025" for x, y in points))
