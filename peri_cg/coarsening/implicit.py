@@ -49,7 +49,7 @@ class Implicit(Coarsener):
         if hierarchy.parts is None:
             raise InputError("the implicit method needs the stiffness in rank-one parts for its preconditioner: "
                              "pass parts=model.assembly.stiffness_parts(body, bonds, laws) to coarsen")
-        builder = Builder(hierarchy, m)
+        builder = Builder.for_level(hierarchy, m)
         P = builder.prolongation(self.radius)
         preconditioner = SparseOperator(sp.csr_matrix(P.T @ builder.K @ P))
         K_ff = builder.K[builder.free][:, builder.free]

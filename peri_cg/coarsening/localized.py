@@ -90,7 +90,7 @@ class Localized(Coarsener):
         if hierarchy.parts is None:
             raise InputError("the localized method needs the stiffness in rank-one parts: pass "
                              "parts=model.assembly.stiffness_parts(body, bonds, laws) to coarsen")
-        builder = Builder(hierarchy, m)
+        builder = Builder.for_level(hierarchy, m)
         if self.tolerance is None:
             radius = self.radius or DEFAULT_RADIUS
             P, stats = builder.prolongation(radius, self.group), None
@@ -181,34 +181,49 @@ class Localized(Coarsener):
 
 
 class Builder:
-    """The pieces of one level's prolongation: interpolation, cell groups, patches and solves."""
+    """The pieces of one level's prolongation: interpolation, cell groups, patches and solves.
 
-    def __init__(self, hierarchy, m: int):
-        level0, coarse = hierarchy.levels[0], hierarchy.levels[m]
-        body, self.m, self.dof = hierarchy.body, m, level0.dof
-        self.K = sp.csr_matrix(level0.operator.array)
-        self.points = body.points
-        self.kept = level0.dofs(coarse.nodes)
-        is_free = np.ones(level0.n_dofs, dtype=bool)
-        is_free[self.kept] = False
+    K        the level-0 stiffness on the nodes at hand (scipy CSR): the whole body, or one rank's
+             local body (coarsening/distributed.py), whose rows are exact on every patch
+    points   their coordinates;  kept: the rows of P that are retained DOFs (identity rows)
+    P0       the first guess (`first_guess`), columns = the level-m DOFs
+    parts    the rank-one terms whose correctors this builder computes (all, or one rank's)
+    cell     the level-m cell size 2^m h;  origin: the corner of the grid of cells (the body's)
+    """
+
+    def __init__(self, K: sp.csr_matrix, points: np.ndarray, kept: np.ndarray, P0: sp.csr_matrix, parts,
+                 cell: float, origin: np.ndarray, m: int, dof: int):
+        self.K, self.points, self.kept, self.P0, self.parts = K, points, kept, P0, parts
+        self.m, self.dof, self.cell, self.origin = m, dof, cell, origin
+        is_free = np.ones(K.shape[0], dtype=bool)
+        is_free[kept] = False
         self.is_free = is_free
         self.free = np.flatnonzero(is_free)
-        interpolated = expand(linear_weights(body.points[coarse.nodes], body.points), self.dof)
-        # Exact identity rows for the retained DOFs (the interpolation gives them up to round-off).
-        self.P0 = sp.csr_matrix(sp.diags(is_free.astype(float)) @ interpolated
-                                + _identity_rows(self.kept, interpolated.shape))
-        self.parts = hierarchy.parts
-        self.HP0 = sp.csr_matrix(self.parts.H @ self.P0)
-        self.cell = body.h * 2**m
-        self.origin = body.points.min(axis=0)
+        self.HP0 = sp.csr_matrix(parts.H @ P0)
         self.seconds = 0.0
         self.factors = PatchFactors()
         self._lambda_min = None
         self.coarse = None  # K^m of the last P the bounds saw
 
+    @classmethod
+    def for_level(cls, hierarchy, m: int) -> "Builder":
+        """The serial route: the replicated level 0 of `hierarchy` and all its terms."""
+        level0, coarse = hierarchy.levels[0], hierarchy.levels[m]
+        body = hierarchy.body
+        kept = level0.dofs(coarse.nodes)
+        P0 = first_guess(body.points[coarse.nodes], body.points, kept, np.arange(len(kept)), level0.dof)
+        return cls(sp.csr_matrix(level0.operator.array), body.points, kept, P0, hierarchy.parts,
+                   body.h * 2**m, body.points.min(axis=0), m, level0.dof)
+
     def prolongation(self, radius: int, group: int | None = None) -> sp.csr_matrix:
         """P = P_0 + sum_G Q_G with patches of `radius` level-m cells around each group G."""
+        return sp.csr_matrix(self.P0 + self.correction(radius, group))
+
+    def correction(self, radius: int, group: int | None = None) -> sp.csr_matrix:
+        """sum_G Q_G over the groups of this builder's terms (rows: its nodes' DOFs)."""
         t0 = time.perf_counter()
+        if self.parts.H.shape[0] == 0:  # a rank whose groups are all another's
+            return sp.csr_matrix(self.P0.shape)
         group = group or max(1, radius // 2)
         size = self.cell * group
         key = _cell_keys(np.floor((self.parts.centres - self.origin) / size).astype(np.int64))
@@ -219,7 +234,7 @@ class Builder:
         centres = self.origin + (centres + 0.5) * size
         tree = cKDTree(self.points)
         reach = 0.5 * size + radius * self.cell + 1e-9 * self.cell
-        patches = tree.query_ball_point(centres, reach, p=np.inf)
+        patches = tree.query_ball_point(centres, reach, p=np.inf) if len(starts) else []
         Q = sp.csr_matrix(self.P0.shape)
         batch: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         # Many small dense factorizations: a threaded BLAS only adds its start-up (and, on a busy
@@ -233,7 +248,7 @@ class Builder:
                     Q = Q + _assemble(batch, self.P0.shape)
                     batch, entries = [], 0
         self.seconds = time.perf_counter() - t0
-        return sp.csr_matrix(self.P0 + Q)
+        return Q
 
     def _corrector(self, rows: np.ndarray, patch_nodes: np.ndarray):
         """-(K_ff on the patch)^-1 (K_G P_0)_f for the terms `rows` of one group G, as COO parts."""
@@ -357,8 +372,16 @@ def _factor(A: sp.csr_matrix):
     return lu.solve, 12 * (lu.L.nnz + lu.U.nnz)
 
 
-def _identity_rows(kept: np.ndarray, shape) -> sp.csr_matrix:
-    return sp.csr_matrix((np.ones(len(kept)), (kept, np.arange(len(kept)))), shape=shape)
+def first_guess(coarse_points: np.ndarray, points: np.ndarray, kept: np.ndarray, kept_columns: np.ndarray,
+                dof: int) -> sp.csr_matrix:
+    """P_0: linear interpolation from the level-m nodes at `coarse_points` to `points`, with exact
+    identity rows at the retained DOFs `kept` (column `kept_columns`; the interpolation gives them
+    up to round-off). Columns: the level-m DOFs."""
+    interpolated = expand(linear_weights(coarse_points, points), dof)
+    is_free = np.ones(interpolated.shape[0])
+    is_free[kept] = 0.0
+    identity = sp.csr_matrix((np.ones(len(kept)), (kept, kept_columns)), shape=interpolated.shape)
+    return sp.csr_matrix(sp.diags(is_free) @ interpolated + identity)
 
 
 def _cell_keys(index: np.ndarray) -> np.ndarray:

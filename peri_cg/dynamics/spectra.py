@@ -13,31 +13,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-
-def _solver(A, B, which: str, nev: int, prefix: str):
-    from petsc4py import PETSc
-    from slepc4py import SLEPc
-
-    eps = SLEPc.EPS().create(PETSc.COMM_SELF)
-    eps.setOptionsPrefix(prefix)
-    eps.setOperators(A, B)
-    eps.setProblemType(SLEPc.EPS.ProblemType.HEP if B is None else SLEPc.EPS.ProblemType.GHEP)
-    eps.setDimensions(nev=nev, ncv=max(2 * nev + 16, 32))
-    eps.setTolerances(tol=1e-12, max_it=5000)
-    if which == "largest":
-        eps.setWhichEigenpairs(SLEPc.EPS.Which.LARGEST_REAL)
-    else:
-        eps.setWhichEigenpairs(SLEPc.EPS.Which.TARGET_REAL)
-        eps.setTarget(0.0)
-        st = eps.getST()
-        st.setType(SLEPc.ST.Type.SINVERT)
-        st.setShift(0.0)
-        ksp = st.getKSP()
-        ksp.setType("preonly")
-        ksp.getPC().setType("lu")
-        ksp.getPC().setFactorSolverType("mumps")
-    eps.setFromOptions()
-    return eps
+from peri_cg.linalg.bounds import eigensolver
 
 
 def _mat(A):
@@ -54,7 +30,7 @@ def lambda_max(K, M: np.ndarray) -> float:
 
     scale = sp.diags(1.0 / np.sqrt(M))
     with pp.destroying(_mat(scale @ sp.csr_matrix(K) @ scale)) as A:
-        with pp.destroying(_solver(A, None, "largest", 1, "dynamics_max_")) as eps:
+        with pp.destroying(eigensolver(A, largest=True, prefix="dynamics_max_")) as eps:
             eps.solve()
             if eps.getConverged() < 1:
                 raise RuntimeError("SLEPc did not converge to lambda_max(K, M)")
@@ -66,7 +42,7 @@ def lowest_modes(K, M: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     from peri_cg.linalg import petsc as pp
 
     with pp.destroying(_mat(K), _mat(sp.diags(M))) as (A, B):
-        with pp.destroying(_solver(A, B, "smallest", k, "dynamics_modes_")) as eps:
+        with pp.destroying(eigensolver(A, B, largest=False, nev=k, prefix="dynamics_modes_")) as eps:
             eps.solve()
             if eps.getConverged() < k:
                 raise RuntimeError(f"SLEPc converged {eps.getConverged()} of the {k} lowest modes")

@@ -47,3 +47,94 @@ def certified_lambda_min(A: sp.spmatrix) -> float:
             return sigma
         sigma *= 0.5
     raise NumericalError("could not certify a positive smallest eigenvalue of K_ff: it is singular or nearly so")
+
+
+# --- the same bounds for distributed PETSc matrices (coarsening/distributed.py) ----------------
+
+def norm_upper_mat(R) -> float:
+    """`norm_upper` of a PETSc Mat: min(||R||_F, sqrt(||R||_1 ||R||_inf)), collective."""
+    from petsc4py import PETSc
+
+    N = PETSc.NormType
+    return float(min(R.norm(N.FROBENIUS), np.sqrt(R.norm(N.NORM_1) * R.norm(N.INFINITY))))
+
+
+def eigensolver(A, B=None, largest: bool = True, nev: int = 1, prefix: str | None = None, tol: float = 1e-12):
+    """A SLEPc EPS on A's communicator for the `nev` largest eigenvalues of symmetric A (Krylov-
+    Schur) or the smallest of SPD A (shift and invert at 0, MUMPS LU: its distributed LU was right
+    where its Cholesky Schur complement was not, PETSc 3.18); generalized with B. Options under
+    `prefix` are read. The caller destroys it."""
+    from slepc4py import SLEPc
+
+    eps = SLEPc.EPS().create(A.getComm())
+    if prefix:
+        eps.setOptionsPrefix(prefix)
+    eps.setOperators(A, B)
+    eps.setProblemType(SLEPc.EPS.ProblemType.HEP if B is None else SLEPc.EPS.ProblemType.GHEP)
+    eps.setDimensions(nev=nev, ncv=max(2 * nev + 16, 32))
+    eps.setTolerances(tol=tol, max_it=5000)
+    if largest:
+        eps.setWhichEigenpairs(SLEPc.EPS.Which.LARGEST_REAL)
+    else:
+        eps.setWhichEigenpairs(SLEPc.EPS.Which.TARGET_REAL)
+        eps.setTarget(0.0)
+        st = eps.getST()
+        st.setType(SLEPc.ST.Type.SINVERT)
+        st.setShift(0.0)
+        ksp = st.getKSP()
+        ksp.setType("preonly")
+        ksp.getPC().setType("lu")
+        ksp.getPC().setFactorSolverType("mumps")
+    eps.setFromOptions()
+    return eps
+
+
+def extreme_eigenvalue(A, largest: bool, tol: float = 1e-12) -> float:
+    """The largest eigenvalue of symmetric A, or the smallest of SPD A (`eigensolver`). Collective;
+    the same value on any rank count to about `tol`."""
+    from peri_cg.linalg.petsc import destroying
+
+    with destroying(eigensolver(A, largest=largest, tol=tol)) as eps:
+        eps.solve()
+        if eps.getConverged() < 1:
+            raise NumericalError(f"the {'largest' if largest else 'smallest'} eigenvalue did not converge "
+                                 f"({eps.getIterationNumber()} iterations)")
+        return float(eps.getEigenvalue(0).real)
+
+
+def negative_eigenvalues_mat(A, shift: float) -> int:
+    """`mumps.negative_eigenvalues` of a distributed PETSc Mat: the negative pivots of the MUMPS
+    LDL^T of A - shift I (ICNTL(13) = 1: the root front is not factored by ScaLAPACK, whose
+    pivots MUMPS does not count)."""
+    from petsc4py import PETSc
+
+    from peri_cg.errors import SolverError
+    from peri_cg.linalg.petsc import destroying
+
+    B = A.duplicate(copy=True)
+    B.shift(-shift)
+    pc = PETSc.PC().create(A.getComm())
+    with destroying(pc, B):
+        pc.setOperators(B)
+        pc.setType("cholesky")
+        pc.setFactorSolverType("mumps")
+        pc.setFactorSetUpSolverType()
+        F = pc.getFactorMatrix()
+        F.setMumpsIcntl(13, 1)
+        try:
+            pc.setUp()
+        except PETSc.Error as error:
+            raise SolverError(f"MUMPS LDL^T of a shifted matrix failed: INFOG(1) = {F.getMumpsInfog(1)}") from error
+        negative = int(F.getMumpsInfog(12))
+    return negative
+
+
+def certified_lambda_min_mat(A) -> float:
+    """`certified_lambda_min` of a distributed SPD PETSc Mat: sigma = 0.9 x the smallest eigenvalue
+    (shift and invert, tol 1e-12), proved below lambda_min by the inertia of A - sigma I."""
+    sigma = 0.9 * extreme_eigenvalue(A, largest=False)
+    for _ in range(30):
+        if sigma > 0 and negative_eigenvalues_mat(A, sigma) == 0:
+            return sigma
+        sigma *= 0.5
+    raise NumericalError("could not certify a positive smallest eigenvalue of K_ff: it is singular or nearly so")

@@ -63,10 +63,16 @@ def _is_specific(key: str, shared: str) -> bool:
 
 def node_range(n_nodes: int, comm) -> tuple[int, int]:
     """(first, stop) of the nodes this rank owns: PETSc's split of n_nodes into size parts."""
-    size, rank = comm.getSize(), comm.getRank()
+    starts = node_starts(n_nodes, comm.getSize())
+    rank = comm.getRank()
+    return int(starts[rank]), int(starts[rank + 1])
+
+
+def node_starts(n_nodes: int, size: int) -> np.ndarray:
+    """The first node of every rank's range, and n_nodes: (size + 1,)."""
     base, extra = divmod(n_nodes, size)
-    first = rank * base + min(rank, extra)
-    return first, first + base + (rank < extra)
+    ranks = np.arange(size + 1)
+    return ranks * base + np.minimum(ranks, extra)
 
 
 def matrix_from_rows(local: sp.csr_matrix, n_global: int, block_size: int, comm, mat_type: str = "aij"):
@@ -143,3 +149,31 @@ def gather_matrix(A) -> sp.csr_matrix:
     cols = np.concatenate([c for _, _, c, _ in parts])
     vals = np.concatenate([v for _, _, _, v in parts])
     return sp.csr_matrix((vals, (rows, cols)), shape=(n_rows, n_cols))
+
+
+def matrix_from_triplets(rows: np.ndarray, cols: np.ndarray, values: np.ndarray, shape: tuple[int, int],
+                         block_size: int, comm):
+    """PETSc AIJ from entries that any rank may hold (duplicates are summed): each entry is sent to
+    the rank owning its row (rows and columns split by node ranges of `block_size` DOFs), summed
+    there, and the rows are created in one piece."""
+    PETSc = _petsc()
+    n_rows, n_cols = shape
+    size = comm.getSize()
+    if size > 1:
+        owner = np.searchsorted(node_starts(n_rows // block_size, size)[1:-1] * block_size, rows, side="right")
+        order = np.argsort(owner, kind="stable")
+        counts = np.bincount(owner, minlength=size)
+        split = np.cumsum(counts)[:-1]
+        outgoing = [np.split(a[order], split) for a in (rows, cols, values)]
+        incoming = comm.tompi4py().alltoall([tuple(part[r] for part in outgoing) for r in range(size)])
+        rows, cols, values = (np.concatenate([piece[j] for piece in incoming]) for j in range(3))
+    r0, r1 = (b * block_size for b in node_range(n_rows // block_size, comm))
+    c0, c1 = (b * block_size for b in node_range(n_cols // block_size, comm))
+    local = sp.csr_matrix((values, (rows - r0, cols)), shape=(r1 - r0, n_cols))
+    local.sum_duplicates()
+    local.sort_indices()
+    csr = (local.indptr.astype(PETSc.IntType), local.indices.astype(PETSc.IntType), local.data)
+    A = PETSc.Mat().createAIJ(((r1 - r0, n_rows), (c1 - c0, n_cols)), bsize=block_size, csr=csr, comm=comm)
+    A.assemble()
+    return A
+

@@ -70,7 +70,7 @@ class PreconditionerLocalized(Localized):
     def build(self, hierarchy, m: int) -> LevelBuild:
         if self.tolerance is not None:
             return super().build(hierarchy, m)
-        builder = Builder(hierarchy, m)
+        builder = Builder.for_level(hierarchy, m)
         P = builder.prolongation(self.radius or DEFAULT_RADIUS, self.group)
         K = sp.csr_matrix(P.T @ builder.K @ P)
         stats = {"error_bound": float("nan"), "patch_seconds": builder.seconds, "nonzeros_P": int(P.nnz)}

@@ -1,0 +1,269 @@
+"""Distributed hierarchies (issue 12, item 2): K^0 and every localized level built and held across
+the ranks; no rank ever holds all of K^0, of P or of K^m.
+
+The localized prolongation P = P_0 + sum_G Q_G (coarsening/localized.py) is a sum over the
+rank-one terms of K^0 (bonds, LPS families), and each corrector Q_G is linear in its terms: the
+terms of a group may be split among ranks and their correctors added. So each rank
+
+1. builds its local model (model/partition.py) with ghosts out to `patch_reach`: every patch of
+   every group that holds one of its terms, plus the stencil that makes those rows of K^0 exact;
+2. computes the correctors of the groups it owns (a group belongs to the rank of the node nearest
+   its centre), over patches that reach into its ghost layer;
+3. sends each row of P (its owned rows of P_0, and every row of its correctors) to the rank that
+   owns the row, where the contributions are summed (`petsc.matrix_from_triplets`).
+
+P is an MPIAIJ (rows: the level-0 node ranges, columns: the level-m node ranges), and
+K^m = P^T K^0 P is PETSc's MatPtAP. Node selection, volumes and masses are computed on every rank
+from the replicated coordinates (O(N) numbers, deterministic: the same on every rank). The
+certified error bound of localized.py is evaluated distributed: ||R||_2 <= min(||R||_F,
+sqrt(||R||_1 ||R||_inf)) of R = (K^0 P)_f, lambda_min(K_ff) by shift and invert and proved by
+the inertia of a distributed MUMPS LDL^T, lambda_max(K^m) by Krylov-Schur (both to 1e-12, so the
+bound is the same on any rank count).
+
+On any rank count the levels equal the serial localized levels at the same radius and group to
+round-off (tests/test_distributed_levels.py, 1 to 3 ranks); the bound differs from the serial one
+only through lambda_min's estimate (the serial method's LOBPCG stops at 1e-4).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from peri_cg.coarsening.localized import DEFAULT_RADIUS, ROUNDOFF, Builder, first_guess
+from peri_cg.coarsening.selection import level_nodes
+from peri_cg.errors import InputError
+from peri_cg.linalg import petsc
+from peri_cg.linalg.bounds import certified_lambda_min_mat, extreme_eigenvalue, norm_upper_mat
+from peri_cg.model.assembly import StiffnessParts, stiffness, stiffness_parts
+from peri_cg.model.body import Body
+from peri_cg.model.materials import dofs_per_node, resolve
+from peri_cg.model import partition
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Discretization:
+    """What each rank needs to build its part of the model: the body (replicated coordinates),
+    the horizon, the laws, the cracks and the bond options."""
+
+    body: Body
+    horizon: float
+    materials: object
+    cracks: Sequence = ()
+    volume_correction: bool = False
+    mixing: str = "harmonic"
+
+    @property
+    def dof(self) -> int:
+        return dofs_per_node(self.law, self.body.dim)
+
+    @property
+    def law(self):
+        return next(iter(resolve(self.materials, self.body.material).values()))
+
+    def local(self, comm, reach: float) -> partition.LocalModel:
+        return partition.local_model(self.body, self.horizon, comm, reach, self.cracks, self.volume_correction)
+
+    def stencil(self) -> float:
+        return partition.stencil_reach(self.materials, self.body, self.horizon, self.volume_correction)
+
+
+@dataclasses.dataclass(eq=False)
+class DistributedLevel:
+    """Level m of a distributed hierarchy: node set (level-0 indices, replicated), volumes,
+    K^m and P = P^{0<-m} (PETSc Mats across the ranks; None on level 0 for P) and its stats."""
+
+    index: int
+    nodes: np.ndarray
+    volumes: np.ndarray
+    K: object
+    P: object
+    dof: int
+    stats: dict
+
+    def destroy(self):
+        for mat in (self.K, self.P):
+            if mat is not None:
+                mat.destroy()
+
+
+def patch_reach(disc: Discretization, m: int, radius: int, group: int) -> float:
+    """How far from an owned node this rank's patches and their exact rows reach. A group belongs
+    to the rank of the node nearest its centre; that node is within half a group's diagonal plus a
+    bond of the centre (a term of the group lies in the group's cell and touches nodes within a
+    bond of its own centre); the patch lies within (half a group + `radius` cells) x sqrt(d) of
+    the centre, the terms' nodes within half a group's diagonal plus a bond; and the rows of all
+    those nodes need the stencil (partition.stencil_reach) beyond."""
+    cell = disc.body.h * 2**m
+    bond = partition.bond_radius(disc.body, disc.horizon, disc.volume_correction)
+    root_d = np.sqrt(disc.body.dim)
+    to_centre = 0.5 * group * cell * root_d + bond
+    beyond = max((0.5 * group + radius) * cell * root_d, 0.5 * group * cell * root_d + bond)
+    return to_centre + beyond + disc.stencil()
+
+
+def owned_terms(parts: StiffnessParts, body: Body, cell: float, group: int, comm) -> np.ndarray:
+    """Rows of the local parts that this rank handles: the terms of the groups (cells of `group`
+    level-m cells, as in Builder.correction) whose centre's nearest node it owns. Every term has
+    one group and every group one rank, so each group's corrector is computed once, by one rank,
+    exactly as in the serial method."""
+    size = cell * group
+    origin = body.points.min(axis=0)
+    index = np.floor((parts.centres - origin) / size)
+    cells, inverse = np.unique(index, axis=0, return_inverse=True)
+    _, nearest = cKDTree(body.points).query(origin + (cells + 0.5) * size)
+    owner = np.searchsorted(petsc.node_starts(body.n_nodes, comm.getSize())[1:-1], nearest, side="right")
+    return np.flatnonzero(owner[inverse.ravel()] == comm.getRank())
+
+
+def stiffness_level(disc: Discretization, comm, reach: float | None = None):
+    """(K^0 as a distributed PETSc Mat, the local model it came from)."""
+    local = disc.local(comm, reach or disc.stencil())
+    K_local = stiffness(local.body, local.bonds, disc.materials, disc.mixing, rows=(0, local.n_owned))
+    A = partition.distributed_stiffness(local, disc.body.n_nodes, disc.materials, comm, disc.mixing, K_local=K_local)
+    return A, local
+
+
+def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, radius: int = DEFAULT_RADIUS,
+                    group: int | None = None, certify: bool = True) -> tuple[object, object, dict]:
+    """(P^{0<-m}, K^m = P^T K^0 P, stats) for the level-m nodes `nodes`, built across the ranks of
+    `comm` from the distributed K^0 (see the module docstring). `certify` adds the error bound."""
+    from petsc4py import PETSc
+
+    t0 = time.perf_counter()
+    body, dof = disc.body, disc.dof
+    group = group or max(1, radius // 2)
+    local = disc.local(comm, patch_reach(disc, m, radius, group))
+    K_local = stiffness(local.body, local.bonds, disc.materials, disc.mixing)
+    parts = stiffness_parts(local.body, local.bonds, disc.materials, disc.mixing)
+    mine = owned_terms(parts, body, body.h * 2**m, group, comm)
+    parts = StiffnessParts(parts.H[mine], parts.s[mine], parts.centres[mine])
+    coarse_of = np.full(body.n_nodes, -1, dtype=np.int64)
+    coarse_of[nodes] = np.arange(len(nodes))
+    kept_nodes = np.flatnonzero(coarse_of[local.nodes] >= 0)
+    kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
+    kept_columns = (dof * coarse_of[local.nodes[kept_nodes]][:, None] + np.arange(dof)).ravel()
+    P0 = first_guess(body.points[nodes], local.body.points, kept, kept_columns, dof)
+    builder = Builder(K_local, local.body.points, kept, P0, parts, body.h * 2**m, body.points.min(axis=0), m, dof)
+    Q = builder.correction(radius, group).tocoo()
+    owned_P0 = P0[: local.n_owned * dof].tocoo()
+    rows = np.concatenate([local.global_dofs(owned_P0.row, dof), local.global_dofs(Q.row, dof)])
+    P = petsc.matrix_from_triplets(rows, np.concatenate([owned_P0.col, Q.col]), np.concatenate([owned_P0.data, Q.data]),
+                                   (body.n_nodes * dof, len(nodes) * dof), dof, comm)
+    del K_local, builder, Q, P0
+    K = K0.PtAP(P)
+    _symmetrize(K)
+    stats = {"radius": radius, "group": group, "patch_seconds": time.perf_counter() - t0,
+             "ghost_nodes": int(comm.tompi4py().allreduce(len(local.nodes) - local.n_owned)),
+             "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
+    if certify:
+        stats.update(level_bound(K0, P, K, nodes, dof, comm))
+    return P, K, stats
+
+
+def _symmetrize(K) -> None:
+    """K <- (K + K^T) / 2: PtAP is symmetric only to round-off."""
+    from petsc4py import PETSc
+
+    Kt = K.transpose(PETSc.Mat())  # with out=: petsc4py 3.18 transposes in place otherwise
+    K.axpy(1.0, Kt)
+    K.scale(0.5)
+    Kt.destroy()
+
+
+def level_bound(K0, P, K, nodes: np.ndarray, dof: int, comm) -> dict:
+    """The certified relative error bound of localized.py (Builder.bounds), distributed."""
+    from petsc4py import PETSc
+
+    n0 = K0.getSize()[0]
+    kept = np.zeros(n0, dtype=bool)
+    kept[(dof * np.asarray(nodes)[:, None] + np.arange(dof)).ravel()] = True
+    first, stop = K0.getOwnershipRange()
+    KP = K0.matMult(P)
+    with petsc.destroying(KP, K0.createVecLeft()) as (R, free):
+        free.setArray((~kept[first:stop]).astype(float))
+        R.diagonalScale(L=free)
+        norm_R = norm_upper_mat(R)
+    owned_free = np.flatnonzero(~kept[first:stop]).astype(PETSc.IntType) + first
+    index_set = PETSc.IS().createGeneral(owned_free, comm=comm)
+    with petsc.destroying(index_set, K0.createSubMatrix(index_set, index_set)) as (_, K_ff):
+        lam_min = certified_lambda_min_mat(K_ff)
+    absolute = norm_R**2 / lam_min
+    top = extreme_eigenvalue(K, largest=True)
+    relative = absolute / (top - absolute) + ROUNDOFF if top > absolute else float("inf")
+    return {"error_bound": float(relative), "error_bound_absolute": float(absolute),
+            "transfer_bound": float(norm_R / lam_min), "lambda_min_ff": float(lam_min),
+            "lambda_max": top, "residual_norm": float(norm_R)}
+
+
+class DistributedHierarchy:
+    """Levels 0..M of a body, every operator and transfer a PETSc Mat across the ranks of `comm`.
+
+    Built by `coarsen_distributed`; `levels[m]` is a DistributedLevel; `solver_level(m)` gives
+    a solvers.problem Level on the same Mat (direct MUMPS solves distributed); `prolong(u, m)`
+    refines a level-m displacement to level 0 with P. Destroy with `close()` (or `with`)."""
+
+    def __init__(self, disc: Discretization, levels: list[DistributedLevel], comm, pieces: np.ndarray):
+        self.disc, self.levels, self.comm, self.pieces = disc, levels, comm, pieces
+
+    def __len__(self) -> int:
+        return len(self.levels)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        for level in self.levels:
+            level.destroy()
+
+    def solver_level(self, m: int):
+        """The level as a coarsening.hierarchy.Level whose operator is the distributed K^m."""
+        from peri_cg.coarsening.hierarchy import Level
+        from peri_cg.linalg.operator import PetscOperator
+
+        level = self.levels[m]
+        return Level(m, level.nodes, level.volumes, PetscOperator(level.K), level.dof,
+                     pieces=self.pieces[level.nodes], stats=level.stats)
+
+    def prolong(self, u: np.ndarray, m: int) -> np.ndarray:
+        """P^{0<-m} u on every rank (u: the whole level-m vector)."""
+        if m == 0:
+            return np.asarray(u, dtype=float).ravel().copy()
+        P = self.levels[m].P
+        with petsc.destroying(*P.createVecs()) as (right, left):
+            lo, hi = right.getOwnershipRange()
+            right.setArray(np.asarray(u, dtype=float).ravel()[lo:hi])
+            P.mult(right, left)
+            return petsc.gather_vector(left)
+
+
+def coarsen_distributed(disc: Discretization, comm, levels: int, keep: Sequence[int] | np.ndarray = (),
+                        radius: int = DEFAULT_RADIUS, group: int | None = None, floating: str = "keep",
+                        certify: bool = True) -> DistributedHierarchy:
+    """A distributed localized hierarchy of `levels` coarse levels (route "direct": every level
+    from level 0, as the serial localized method), at a fixed `radius` and `group`."""
+    if not isinstance(levels, (int, np.integer)) or levels < 0:
+        raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
+    K0, local = stiffness_level(disc, comm)
+    out = []
+    try:
+        out.append(DistributedLevel(0, np.arange(disc.body.n_nodes), disc.body.volumes.copy(), K0, None, disc.dof, {}))
+        _, labels = partition.components(local, disc.body.n_nodes, comm)
+        del local
+        for m, (nodes, volumes) in enumerate(level_nodes(disc.body, levels, keep, labels, disc.dof, floating)[1:],
+                                             start=1):
+            t0 = time.perf_counter()
+            P, K, stats = localized_level(disc, K0, nodes, m, comm, radius, group, certify)
+            stats["seconds"] = time.perf_counter() - t0
+            out.append(DistributedLevel(m, nodes, volumes, K, P, disc.dof, stats))
+    except BaseException:
+        for level in out:
+            level.destroy()
+        raise
+    return DistributedHierarchy(disc, out, comm, labels)

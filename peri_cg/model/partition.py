@@ -1,0 +1,158 @@
+"""A body split across MPI ranks: owned nodes, ghost layers, and the rows of K^0 each rank assembles.
+
+Rank r owns the contiguous node range `petsc.node_range(N, comm)` (PETSc's split). Renumbering the
+body along a space-filling curve first (`morton_order`, `Body.subset`) makes every range a compact
+piece of space, so that the ghost layers (and the communication of a mat-vec) scale with the
+partition's surface. Every rank holds the body's coordinates, volumes and material ids (O(N)
+numbers, replicated), never all of its bonds or of K^0:
+
+* `local_model(body, horizon, comm, reach=...)`: this rank's owned nodes and every node within
+  `reach` of them (its ghosts), with the bonds found among them and cut by the cracks. The bonds
+  of the owned nodes are all there when reach >= the bond radius; a family is complete (its
+  weighted volume exact) when the node is within reach - bond radius.
+* `stencil_reach`: the reach at which the rows of the owned nodes are exact: one bond radius
+  (bond-based, diffusion), two for LPS (a family's dilatation couples its neighbours' neighbours,
+  and the bond coefficients need the weighted volumes of both ends).
+* `distributed_stiffness`: K^0 as a PETSc Mat from those rows, entry for entry the serial one
+  (tests/test_partition.py, 1 to 3 ranks).
+* `components`: the pieces of the body (cracks cut it) from the local bond graphs, without a
+  global bond list.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from peri_cg.linalg import petsc
+from peri_cg.model.assembly import stiffness
+from peri_cg.model.body import Body
+from peri_cg.model.bonds import Bonds, cut, find_bonds
+from peri_cg.model.materials import LPS, dofs_per_node, resolve
+
+SLACK = 1e-9  # relative: a node at exactly the reach on a lattice is not lost to round-off
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LocalModel:
+    """This rank's part of a body: the owned nodes (global first..stop-1, local 0..n_owned-1) and
+    then the ghosts (sorted by global index); `nodes` is the global index of each local node and
+    `bonds` the bonds among them (local numbering), cracks cut."""
+
+    body: Body
+    nodes: np.ndarray
+    n_owned: int
+    bonds: Bonds
+    reach: float
+
+    @property
+    def first(self) -> int:
+        return int(self.nodes[0]) if self.n_owned else 0
+
+    def global_dofs(self, local_dofs: np.ndarray, dof: int) -> np.ndarray:
+        local_dofs = np.asarray(local_dofs, dtype=np.int64)
+        return dof * self.nodes[local_dofs // dof] + local_dofs % dof
+
+
+def bond_radius(body: Body, horizon: float, volume_correction: bool) -> float:
+    """How far a bond reaches: the horizon, plus half a spacing with the partial-volume correction."""
+    return horizon + 0.5 * body.h if volume_correction else horizon
+
+
+def stencil_reach(materials, body: Body, horizon: float, volume_correction: bool = False) -> float:
+    """The ghost reach at which the owned rows of K^0 are exact (see the module docstring)."""
+    law = next(iter(resolve(materials, body.material).values()))
+    return (2.0 if isinstance(law, LPS) else 1.0) * bond_radius(body, horizon, volume_correction)
+
+
+def morton_order(points: np.ndarray, bits: int = 20) -> np.ndarray:
+    """A permutation of the points along a Morton (Z-order) curve: contiguous ranges of it are
+    compact pieces of space. ``body.subset(morton_order(body.points))`` renumbers a body."""
+    points = np.asarray(points, dtype=float)
+    lo, span = points.min(axis=0), np.ptp(points, axis=0)
+    scaled = (points - lo) / np.where(span > 0, span, 1.0)
+    cells = np.minimum((scaled * (2**bits)).astype(np.uint64), np.uint64(2**bits - 1))
+    key = np.zeros(len(points), dtype=np.uint64)
+    d = points.shape[1]
+    for bit in range(bits):
+        for a in range(d):
+            key |= ((cells[:, a] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(d * bit + a)
+    return np.argsort(key, kind="stable")
+
+
+def nodes_within(points: np.ndarray, centres: np.ndarray, reach: float) -> np.ndarray:
+    """Sorted indices of the points within `reach` (Euclidean) of any of the centres."""
+    if len(centres) == 0:
+        return np.zeros(0, dtype=np.int64)
+    reach = reach * (1 + SLACK)
+    lo, hi = centres.min(axis=0) - reach, centres.max(axis=0) + reach
+    candidates = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+    distance, _ = cKDTree(centres).query(points[candidates], k=1, distance_upper_bound=reach)
+    return candidates[np.isfinite(distance)]
+
+
+def local_model(body: Body, horizon: float, comm, reach: float, cracks: Sequence = (),
+                volume_correction: bool = False) -> LocalModel:
+    """The owned nodes of this rank, their ghosts within `reach`, and the bonds among them."""
+    first, stop = petsc.node_range(body.n_nodes, comm)
+    near = nodes_within(body.points, body.points[first:stop], reach)
+    ghosts = near[(near < first) | (near >= stop)]
+    nodes = np.concatenate([np.arange(first, stop), ghosts]).astype(np.int64)
+    # The global spacing: a local estimate from the volumes could differ (partial-volume weights use it).
+    sub = dataclasses.replace(body.subset(nodes), spacing=body.h)
+    bonds = find_bonds(sub, horizon, volume_correction)
+    return LocalModel(sub, nodes, stop - first, cut(sub, bonds, cracks), float(reach))
+
+
+def distributed_stiffness(local: LocalModel, n_nodes: int, materials, comm, mixing: str = "harmonic",
+                          mat_type: str = "aij", prefix: str | None = None, K_local: sp.csr_matrix | None = None):
+    """K^0 as a PETSc Mat: each rank assembles the rows of its owned nodes on its local body
+    (`K_local`, if already assembled there, is reused); block size = DOFs per node; the rigid
+    motions (the constant for diffusion) are its near-nullspace."""
+    dof = dofs_per_node(next(iter(resolve(materials, local.body.material).values())), local.body.dim)
+    if K_local is None:
+        K_local = stiffness(local.body, local.bonds, materials, mixing, rows=(0, local.n_owned))
+    rows = sp.csr_matrix(K_local[: local.n_owned * dof])
+    rows = sp.csr_matrix((rows.data, local.global_dofs(rows.indices, dof), rows.indptr),
+                         shape=(rows.shape[0], n_nodes * dof))
+    A = petsc.matrix_from_rows(rows, n_nodes * dof, dof, comm, mat_type)
+    if prefix:
+        A.setOptionsPrefix(prefix)
+    with petsc.destroying(rigid_nullspace(local.body.points[: local.n_owned], dof, A)) as modes:
+        A.setNearNullSpace(modes)
+    return A
+
+
+def rigid_nullspace(owned_points: np.ndarray, dof: int, A):
+    """The rigid motions of the rows of A (this rank's points), orthonormalized by PETSc; the
+    constant for a scalar field. The caller destroys it."""
+    from petsc4py import PETSc
+
+    if dof == 1:  # diffusion, and the one translation of a 1D bar
+        return PETSc.NullSpace().create(constant=True, comm=A.getComm())
+    with petsc.destroying(A.createVecRight()) as coords:
+        coords.setBlockSize(dof)
+        coords.setArray(np.ascontiguousarray(owned_points, dtype=float).ravel())
+        return PETSc.NullSpace().createRigidBody(coords)
+
+
+def components(local: LocalModel, n_nodes: int, comm) -> tuple[int, np.ndarray]:
+    """(count, label of each node) of the bond graph, on every rank: each rank links the nodes of
+    each connected piece of its own bonds (those with an owned end) in a chain, the chains are
+    gathered (about one edge per local node) and their graph is solved once; the labels are those
+    of `bonds.components` on the whole body (numbered by their lowest node)."""
+    pairs = local.bonds.pairs
+    mine = pairs[(pairs < local.n_owned).any(axis=1)]
+    n_local = len(local.nodes)
+    graph = sp.coo_matrix((np.ones(len(mine)), (mine[:, 0], mine[:, 1])), shape=(n_local, n_local))
+    _, label = connected_components(graph, directed=False)
+    order = np.lexsort((local.nodes, label))
+    same = label[order][1:] == label[order][:-1]
+    edges = np.stack([local.nodes[order][:-1][same], local.nodes[order][1:][same]], axis=1)
+    edges = np.concatenate(comm.tompi4py().allgather(edges)) if comm.getSize() > 1 else edges
+    whole = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_nodes, n_nodes))
+    return connected_components(whole, directed=False)

@@ -1,0 +1,145 @@
+"""Distributed hierarchies (issue 12, items 2 and 3): every level built and held across the ranks.
+
+Each test compares the distributed hierarchy on COMM_WORLD with an independent serial computation
+in the same process: the serial localized method (scipy, coarsening/localized.py) at the same
+radius and group, the exact Schur complement (dense), and the distributed route itself on
+COMM_SELF (the same algorithm on one rank). Runs serially, on 2 ranks (make test-mpi) and on 3
+(tests/test_serial_parallel.py).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import peri_cg as pc
+from peri_cg.coarsening.distributed import Discretization, coarsen_distributed
+from peri_cg.coarsening.hierarchy import coarsen
+from peri_cg.linalg import petsc
+from peri_cg.model.assembly import stiffness_parts
+from peri_cg.solvers.problem import Displacement, Force, Problem, solve
+
+pytestmark = [pytest.mark.mpi, pytest.mark.petsc]
+
+H = 0.125
+CRACK = pc.SegmentCrack((2.01, -1.0), (2.01, 1.1))
+CASES = {
+    "plate-bb-crack": lambda: (pc.grid((4.0, 2.0), H), pc.BondBased(youngs_modulus=3.0, plane="stress"), [CRACK], False),
+    "plate-lps-vc": lambda: (pc.grid((4.0, 2.0), H), pc.LPS.from_youngs(3.0, 0.3), [], True),
+    "plate-diffusion-composite": lambda: (
+        pc.grid((4.0, 2.0), H).with_materials([(pc.Ball((2.0, 1.0), 0.6), 1)]),
+        {0: pc.Diffusion(conductivity=1.0), 1: pc.Diffusion(conductivity=1e3)}, [CRACK], False),
+    "block-lps": lambda: (pc.grid((2.0, 1.0, 1.0), 0.25), pc.LPS.from_youngs(3.0, 0.2), [], False),
+}
+RADIUS = {"block-lps": 1}
+
+
+def _setup(name):
+    body, law, cracks, correction = CASES[name]()
+    horizon = (2.015 if body.dim == 3 else 3.015) * body.h
+    disc = Discretization(body, horizon, law, cracks, correction)
+    keep = np.flatnonzero(body.points[:, 0] < body.h) if body.dim else None
+    return disc, keep
+
+
+def _serial(disc, keep, levels, radius, group):
+    body = disc.body
+    bonds = pc.cut(body, pc.find_bonds(body, disc.horizon, volume_correction=disc.volume_correction), disc.cracks)
+    K0 = pc.stiffness(body, bonds, disc.materials)
+    parts = stiffness_parts(body, bonds, disc.materials)
+    return coarsen(body, K0, disc.dof, levels, keep, method="localized", radius=radius, group=group, parts=parts)
+
+
+def _relative(A, B) -> float:
+    return float(abs(A - B).max() / abs(B).max())
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_levels_equal_the_serial_localized_levels(PETSc, name):
+    disc, keep = _setup(name)
+    radius = RADIUS.get(name, 2)
+    serial = _serial(disc, keep, 2, radius, 1)
+    with coarsen_distributed(disc, PETSc.COMM_WORLD, 2, keep, radius=radius, group=1, certify=False) as dist:
+        for m in range(3):
+            level = dist.levels[m]
+            assert np.array_equal(level.nodes, serial[m].nodes)
+            assert np.allclose(level.volumes, serial[m].volumes, rtol=1e-14, atol=0)
+            assert _relative(petsc.gather_matrix(level.K), serial[m].K) <= 1e-12
+            if m:
+                assert _relative(petsc.gather_matrix(level.P), serial[m].transfer.P) <= 1e-12
+                # Held across the ranks: each rank has its own rows of P and K^m only.
+                first, stop = petsc.node_range(level.nodes.size, PETSc.COMM_WORLD)
+                assert level.K.getOwnershipRange() == (disc.dof * first, disc.dof * stop)
+        assert np.array_equal(dist.pieces, serial[0].pieces)
+
+
+def test_error_bounds_are_the_same_on_any_rank_count_and_certify(PETSc):
+    """The distributed certificate on COMM_WORLD equals the one on COMM_SELF to 1e-12, and lies
+    above the true error ||K^m - K*|| / ||K*|| of the exact Schur complement K*."""
+    disc, keep = _setup("plate-bb-crack")
+    stats = {}
+    for name, comm in (("world", PETSc.COMM_WORLD), ("self", PETSc.COMM_SELF)):
+        with coarsen_distributed(disc, comm, 1, keep, radius=3, group=1) as dist:
+            stats[name] = dist.levels[1].stats
+            K1 = petsc.gather_matrix(dist.levels[1].K).toarray()
+            nodes = dist.levels[1].nodes
+    for key in ("error_bound", "error_bound_absolute", "transfer_bound", "lambda_min_ff", "lambda_max"):
+        a, b = stats["world"][key], stats["self"][key]
+        assert abs(a - b) <= 1e-12 * abs(b), key
+    exact = _serial(disc, keep, 1, radius=3, group=1)
+    K0 = exact[0].K.toarray()
+    kept = (disc.dof * nodes[:, None] + np.arange(disc.dof)).ravel()
+    free = np.setdiff1d(np.arange(K0.shape[0]), kept)
+    star = K0[np.ix_(kept, kept)] - K0[np.ix_(kept, free)] @ np.linalg.solve(K0[np.ix_(free, free)],
+                                                                            K0[np.ix_(free, kept)])
+    true = np.linalg.norm(K1 - star, 2) / np.linalg.norm(star, 2)
+    assert 0 < true <= stats["world"]["error_bound"]
+    assert np.linalg.eigvalsh(K1 - star).min() >= -1e-12 * np.abs(star).max()  # stiffer, never softer
+
+
+@pytest.mark.parametrize("name", ["plate-bb-crack", "plate-lps-vc", "block-lps"])
+def test_solutions_and_end_forces_equal_the_serial_ones(PETSc, name):
+    """Direct solves on the distributed levels (MUMPS across the ranks) against the serial
+    localized hierarchy's solves: displacements and end forces to 1e-12, and refinement with P."""
+    disc, keep = _setup(name)
+    body = disc.body
+    x = body.points[:, 0]
+    right = np.flatnonzero(x > x.max() - body.h)
+    zeros = [0.0] * disc.dof
+    top = np.flatnonzero(body.points[:, -1] > body.points[:, -1].max() - body.h)
+    problem = Problem([Displacement("left", keep, zeros), Displacement("right", right, [1e-3] + [None] * (disc.dof - 1)),
+                       Force("top", top, total=[0.0] + [-1e-2] * (disc.dof - 1))], body.volumes, disc.dof, body.points)
+    radius = RADIUS.get(name, 2)
+    keep_all = np.union1d(np.union1d(keep, right), top)
+    serial = _serial(disc, keep_all, 2, radius, 1)
+    with coarsen_distributed(disc, PETSc.COMM_WORLD, 2, keep_all, radius=radius, group=1, certify=False) as dist:
+        for m in range(3):
+            mine = solve(dist.solver_level(m), problem, PETSc.COMM_WORLD)
+            want = solve(serial[m], problem, PETSc.COMM_SELF)
+            scale = np.abs(want.u).max()
+            assert np.abs(mine.u - want.u).max() <= 1e-12 * scale
+            for key, force in want.forces.items():
+                assert np.abs(mine.forces[key] - force).max() <= 1e-12 * np.abs(want.forces["right"]).max(), key
+            refined = dist.prolong(mine.u.ravel(), m)
+            expected = want.u.ravel() if m == 0 else serial[m].transfer.prolong(want.u.ravel())
+            assert np.abs(refined - expected).max() <= 1e-12 * scale
+
+
+def test_no_rank_holds_all_of_the_level_zero_model(PETSc):
+    """On several ranks each local model is a part of the body (ghosts included) and K^0's rows
+    are split; serially the local model is the body."""
+    from peri_cg.coarsening.distributed import stiffness_level
+
+    body = pc.grid((8.0, 2.0), H)
+    disc = Discretization(body, 3.015 * H, pc.BondBased(youngs_modulus=1.0))
+    K0, local = stiffness_level(disc, PETSc.COMM_WORLD)
+    try:
+        size = PETSc.COMM_WORLD.getSize()
+        assert local.n_owned == np.diff(petsc.node_range(body.n_nodes, PETSc.COMM_WORLD))[0]
+        if size > 1:
+            assert len(local.nodes) < body.n_nodes
+        else:
+            assert len(local.nodes) == body.n_nodes
+        rows = K0.getOwnershipRange()
+        assert rows[1] - rows[0] == 2 * local.n_owned
+    finally:
+        K0.destroy()
