@@ -1,0 +1,92 @@
+"""Serial = parallel on shipped scenes (issue 12, item 3): the CLI run serially and under mpiexec
+gives report.json files that agree to 1e-12 (`peri_cg.studies.agreement.compare`, the comparison of
+scripts/serial_parallel.py).
+
+Each run is a fresh process (``python -m peri_cg run``), so this test is not marked ``mpi``: it runs
+in the serial suite and launches mpiexec itself (under ``mpiexec -n 2 pytest -m mpi`` it is
+deselected). The scenes are the cheapest that agree to 1e-12: plate_hole_2d and heat_crack_2d on 2
+ranks, and heat_crack_2d also on 3 (oversubscribed). bar_1d is left out: its level-0 reaction
+(-1000.0000000185 N serially, -1000.0000000173 N on 2 ranks, against an exact 1000 N) differs by
+1.2e-12, a tenth of its own round-off; see scripts/serial_parallel.py and its report.
+About 40 s on 2 cores.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from peri_cg.studies import agreement
+
+pytestmark = [pytest.mark.petsc, pytest.mark.slow,
+              pytest.mark.skipif(shutil.which("mpiexec") is None, reason="needs mpiexec (openmpi-bin)")]
+
+SCENES = Path(__file__).resolve().parents[1] / "data" / "scenes"
+
+
+@pytest.fixture(scope="module")
+def serial_reports(tmp_path_factory):
+    """The serial report of each scene, run once for all rank counts."""
+    pytest.importorskip("petsc4py")
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            out = tmp_path_factory.mktemp(f"{name}_serial")
+            cache[name] = agreement.run_scene(SCENES / f"{name}.toml", out, 1, timeout=300)[0]
+        return cache[name]
+    return get
+
+
+@pytest.mark.parametrize("name, ranks", [("heat_crack_2d", 2), ("heat_crack_2d", 3), ("plate_hole_2d", 2)],
+                         ids=["heat_crack_2d-n2", "heat_crack_2d-n3", "plate_hole_2d-n2"])
+def test_serial_equals_parallel(serial_reports, tmp_path, name, ranks):
+    serial = serial_reports(name)
+    parallel = agreement.run_scene(SCENES / f"{name}.toml", tmp_path / f"ranks{ranks}", ranks, timeout=300)[0]
+    assert parallel["ranks"] == ranks and serial["ranks"] == 1
+    result = agreement.compare(serial, parallel, 1e-12)
+    assert result.compared > 40  # levels, end forces, displacements, invariance numbers
+    assert result.passed, result.summary()
+
+
+def test_compare_scales_and_exclusions():
+    """The comparison itself: timings ignored, zeros judged against their family, relative errors
+    absolutely, strings exactly."""
+    a = {"ranks": 1, "stages": [{"name": "solve", "seconds": 1.0}],
+         "levels": [{"level": 0, "solve_seconds": 0.1, "max_abs_displacement": 1.0, "max_rel_displacement_diff": 3e-12,
+                     "end_forces": {"left": [-1e5, 1e-9], "right": [1e5, 0.0]}}]}
+    b = json.loads(json.dumps(a))
+    b.update(ranks=2)
+    b["stages"][0]["seconds"] = 7.0
+    b["levels"][0].update(solve_seconds=9.0, max_rel_displacement_diff=3.5e-12)
+    b["levels"][0]["end_forces"]["left"][1] = 5e-8      # 4.9e-8 / 1e5 = 4.9e-13 of the family's scale
+    result = agreement.compare(a, b)
+    assert result.passed, result.summary()
+    assert result.compared == 7
+    b["levels"][0]["max_abs_displacement"] = 1.0 + 3e-12
+    b["stages"][0]["name"] = "other"
+    result = agreement.compare(a, b)
+    assert [f[0] for f in result.failures] == ["levels[0].max_abs_displacement"]
+    assert [m[0] for m in result.mismatches] == ["stages[0].name"]
+    assert not result.passed
+
+
+def test_distributed_hierarchy_on_three_ranks():
+    """The distributed assembly and levels (tests/test_partition.py, tests/test_distributed_levels.py)
+    on 3 ranks, oversubscribed: each compares its distributed result with an independent serial one
+    in the same process (make test-mpi runs them on 2)."""
+    import os
+    import subprocess
+    import sys
+
+    tests = Path(__file__).resolve().parent
+    env = {key: value for key, value in os.environ.items()
+           if not key.startswith(("OMPI_", "PMIX_", "PMI_", "ORTE_", "OPAL_", "HYDRA_"))}
+    env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    cmd = [agreement.mpiexec(), "--oversubscribe", "-n", "3", sys.executable, "-m", "pytest", "-q", "--color=no",
+           "-p", "no:cacheprovider", "-m", "mpi", str(tests / "test_partition.py"), str(tests / "test_distributed_levels.py")]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=tests.parent)
+    assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
+    assert " passed" in proc.stdout and "failed" not in proc.stdout
