@@ -7,6 +7,8 @@ spectra, transfers, caches, reports) asks the operator, never the type of its st
     dense_block(rows, cols)  the same as a dense ndarray
     diagonal()             (n,) ndarray
     op @ x                 product with a vector or a block of columns (ndarray out)
+    extended_product(x)    the same accumulated in extended precision (np.longdouble out), for
+                           residuals and Rayleigh quotients that cancel (refinement, reactions)
     scaled(d)              diag(d) K diag(d), same kind
     nonzeros, memory_bytes, symmetry_error()
     node_graph(dof)        the (n_nodes, n_nodes) graph of nonzero blocks (for the body's pieces)
@@ -47,6 +49,16 @@ class LevelOperator:
     def dense_block(self, rows, cols) -> np.ndarray:
         return self.block(rows, cols).to_dense()
 
+    def extended_product(self, x) -> np.ndarray:
+        """K x with the products and sums in extended precision (np.longdouble: a 64-bit
+        significand on x86-64, unit round-off 5.4e-20), as np.longdouble. For a residual K u - f
+        or a Rayleigh quotient v^T K v whose terms cancel (a clamped end's reaction, the smallest
+        eigenvalue of an ill-conditioned block): in working precision their round-off is eps times
+        |K| |x|, so they vary with the factorization that produced u or v. The default (an
+        operator known only by its products: matrix-free, distributed) is the working-precision
+        product; where np.longdouble is double the same holds."""
+        return np.asarray(self @ x, dtype=np.longdouble)
+
     def __rmatmul__(self, x):
         return np.asarray(x) @ self.array
 
@@ -73,6 +85,16 @@ class SparseOperator(LevelOperator):
 
     def __matmul__(self, x):
         return self.array @ x
+
+    def extended_product(self, x) -> np.ndarray:
+        # By blocks of about 2M stored entries: a widened copy of the whole of a large K would
+        # cost 16 bytes per entry on top of it.
+        K, x = self.array, np.asarray(x, dtype=np.longdouble)
+        out = np.empty((K.shape[0],) + x.shape[1:], dtype=np.longdouble)
+        edges = np.unique(np.r_[0, np.searchsorted(K.indptr, np.arange(1 << 21, K.nnz, 1 << 21)), K.shape[0]])
+        for first, stop in zip(edges[:-1], edges[1:]):
+            out[first:stop] = K[first:stop].astype(np.longdouble) @ x
+        return out
 
     def scaled(self, d: np.ndarray) -> SparseOperator:
         return SparseOperator(sp.diags(d) @ self.array @ sp.diags(d))
@@ -135,6 +157,15 @@ class DenseOperator(LevelOperator):
 
     def __matmul__(self, x):
         return self.array @ x
+
+    def extended_product(self, x) -> np.ndarray:
+        # By blocks of rows: the widened copy of the whole matrix would take twice its memory.
+        x = np.asarray(x, dtype=np.longdouble)
+        out = np.empty((self.n,) + x.shape[1:], dtype=np.longdouble)
+        step = max(1, (1 << 21) // max(self.shape[1], 1))
+        for first in range(0, self.n, step):
+            out[first:first + step] = self.array[first:first + step].astype(np.longdouble) @ x
+        return out
 
     def scaled(self, d: np.ndarray) -> DenseOperator:
         return DenseOperator(self.array * np.outer(d, d))

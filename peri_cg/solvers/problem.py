@@ -246,10 +246,39 @@ def _run(ksp, b, x, index: int, prefix: str) -> None:
                           f"{ksp.getIterationNumber()} iterations (options prefix -{prefix})")
 
 
-def _ksp_solve(system: System, index: int, prefix: str, comm, refinement_steps: int) -> tuple[np.ndarray, int]:
+def _system_residual(op, f: np.ndarray, fixed: np.ndarray, system: System, reduced: bool):
+    """The residual b - A x of the system, formed from the level's u = system.full(x) as f - K u
+    with K u in extended precision (`LevelOperator.extended_product`), zero at the constrained DOFs.
+
+    A working-precision residual carries round-off eps |K| |u| per row, as large as the residual of
+    the solve itself, so refinement with it stops where the factorization left u: 1- and 2-process
+    MUMPS factorizations of the 1D bar gave u 8e-13 apart and clamp reactions 1.2e-12 apart. With
+    this one, refinement converges to the solution of the stored K whatever the factorization.
+    The system space is the level's DOFs (in place) or, `reduced`, the free DOFs scaled by `scale`
+    (A = S K_ff S, x = S^-1 u_f, so b - A x = S (f - K u)_f); `full` is u_free = scale * x, so
+    full(1) gives the scale."""
+    free = np.setdiff1d(np.arange(op.n), fixed)
+    scale = None
+    if reduced:
+        with pp.destroying(system.x.duplicate()) as ones:
+            ones.set(1.0)
+            scale = system.full(ones)[free]
+
+    def residual(x, out) -> None:
+        r = np.asarray(f - op.extended_product(system.full(x)), dtype=float)
+        r = scale * r[free] if reduced else np.where(np.isin(np.arange(op.n), fixed), 0.0, r)
+        lo, hi = out.getOwnershipRange()
+        out.setArray(r[lo:hi])
+
+    return residual
+
+
+def _ksp_solve(system: System, index: int, prefix: str, comm, refinement_steps: int,
+               residual=None) -> tuple[np.ndarray, int]:
     """(u of the level, KSP iterations) of the PETSc system, then `refinement_steps` of iterative
     refinement x += A^-1 (b - A x) reusing a direct factorization (skipped with an iterative
-    -solve_ksp_type, where it would be a second full solve)."""
+    -solve_ksp_type, where it would be a second full solve). `residual(x, out)` writes b - A x
+    into `out` (default: A.mult in working precision)."""
     from petsc4py import PETSc
 
     with pp.destroying(PETSc.KSP().create(comm)) as ksp:
@@ -258,11 +287,14 @@ def _ksp_solve(system: System, index: int, prefix: str, comm, refinement_steps: 
             _run(ksp, system.b, system.x, index, prefix)
             iterations = ksp.getIterationNumber()
             if ksp.getType() == "preonly" and refinement_steps > 0:
-                with pp.destroying(system.b.duplicate(), system.x.duplicate()) as (residual, correction):
+                with pp.destroying(system.b.duplicate(), system.x.duplicate()) as (r, correction):
                     for _ in range(refinement_steps):
-                        system.A.mult(system.x, residual)
-                        residual.aypx(-1.0, system.b)
-                        _run(ksp, residual, correction, index, prefix)
+                        if residual is None:
+                            system.A.mult(system.x, r)
+                            r.aypx(-1.0, system.b)
+                        else:
+                            residual(system.x, r)
+                        _run(ksp, r, correction, index, prefix)
                         system.x.axpy(1.0, correction)
             return system.full(system.x), iterations
 
@@ -274,8 +306,12 @@ def solve(level: Level, problem: Problem, comm, prefix: str = "solve_", refineme
     The system and its direct solver follow the level's operator (see the module docstring);
     `scaling=False` solves a dense level's free-free block without the unit-diagonal scaling. The
     KSP reads options under f"{prefix}l{m}_", then `prefix`. `refinement_steps` of iterative
-    refinement follow the solve (in working precision; on the composite bar it cut the level-0 vs
-    level-1 difference of a load-driven solve from 2.5e-11 to 4.7e-12).
+    refinement follow the solve, with the residual f - K u accumulated in extended precision
+    (`_system_residual`; in working precision it cut the level-0 vs level-1 difference of a
+    load-driven solve on the composite bar from 2.5e-11 to 4.7e-12). The reactions are sums of
+    K u - f over each displacement set, formed the same way: a clamped end's reaction is a sum of
+    terms that cancel (on the 1D bar, 1- and 2-process runs gave 1000 N to 1.2e-12 in working
+    precision, 1e-15 apart with both).
     """
     t0 = time.perf_counter()
     problem.check_supported(level)
@@ -293,11 +329,12 @@ def solve(level: Level, problem: Problem, comm, prefix: str = "solve_", refineme
         system = reduced_system(op, f, fixed, values, comm, scaling, level.index)
     specific = f"{prefix}l{level.index}_"
     with pp.destroying(system.A, system.b, system.x, system.P), pp.options_inherited(prefix, specific):
-        u, iterations = _ksp_solve(system, level.index, specific, comm, refinement_steps)
-    residual = op @ u - f
+        refine = _system_residual(op, f, fixed, system, kind != "mumps") if system.ksp_type == "preonly" else None
+        u, iterations = _ksp_solve(system, level.index, specific, comm, refinement_steps, refine)
+    residual = op.extended_product(u) - f
     forces = {}
     for c in problem.conditions:
         local = level.local(np.atleast_1d(c.nodes))
         total = residual if isinstance(c, Displacement) else f
-        forces[c.name] = total.reshape(-1, level.dof)[local].sum(axis=0)
+        forces[c.name] = np.asarray(total.reshape(-1, level.dof)[local].sum(axis=0), dtype=float)
     return Solution(level.index, u.reshape(level.n_nodes, level.dof), forces, time.perf_counter() - t0, iterations)

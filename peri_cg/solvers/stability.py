@@ -173,10 +173,32 @@ def _constrained_extremes(op: LevelOperator, constrained: np.ndarray, comm, leve
     extremes = []
     for name, block in (("", K_ff.scaled(d)), ("unscaled_", K_ff)):
         with pp.destroying(block.to_petsc(comm)) as B:
-            top, _, _ = _eigensolve(B, 1, f"{name}cmax_", level)
-            low, _, _ = _eigensolve(B, 1, f"{name}cmin_", level, -1e-12 * float(top[-1]), block.factor_solver(comm))
-        extremes.append((float(low[0]), float(top[-1])))
+            top, top_vectors, _ = _eigensolve(B, 1, f"{name}cmax_", level)
+            low, low_vectors, _ = _eigensolve(B, 1, f"{name}cmin_", level, -1e-12 * float(top[-1]),
+                                              block.factor_solver(comm))
+        extremes.append((_rayleigh_quotient(block, low_vectors[0], float(low[0])),
+                         _rayleigh_quotient(block, top_vectors[-1], float(top[-1]))))
     return extremes[0], extremes[1], bool(held.all())
+
+
+def _rayleigh_quotient(block: LevelOperator, v: np.ndarray, value: float) -> float:
+    """The eigenvalue `value` of the symmetric `block` refined to the Rayleigh quotient of its
+    converged vector v, v^T K v / v^T v, accumulated in extended precision.
+
+    Shift-and-invert returns lambda_min through a factorization (LAPACK on one rank, ScaLAPACK or
+    MUMPS on several), with an error up to eps * cond relative: on the composite bar the scaled
+    condition numbers of 1- and 2-rank runs differed by 1.4e-12 (level 0, the same K) to 4.2e-12
+    (level 1), and level 0's lambda_min differed between two 2-rank runs. The quotient's error is
+    second order in the vector's (sin^2 of its angle times the spread of the spectrum, below 1e-18
+    relative here) plus the round-off of v^T K v: eps |v|^T |K| |v| in working precision (as large
+    as the factorization's), 2000 times less in extended. There, the quotients agree to 3e-14
+    between the 1- and 2-rank levels (whose K differ by round-off themselves) where dense LAPACK
+    eigenvalues of the same blocks differ by 1e-11. A vector that is not finite (no converged
+    pair) leaves `value` as it is."""
+    if not np.all(np.isfinite(v)) or not np.any(v):
+        return value
+    w = np.asarray(v, dtype=np.longdouble)
+    return float((w @ block.extended_product(v)) / (w @ w))
 
 
 def level_spectrum(level, points0: np.ndarray, constrained: np.ndarray | None, density: np.ndarray | None,
