@@ -35,63 +35,14 @@ import time
 
 import numpy as np
 
+from peri_cg.studies.footprint import Stages, max_op, status
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 BEGIN, END = "<!-- scaling:begin -->", "<!-- scaling:end -->"
 STAGES = ["bonds", "K0 serial", "parts", "K0 dist.", "selection", "patches", "PtAP", "factor L0", "factor Lm", "solve MG",
           "spectra"]
 DISTRIBUTED = ["K0 dist.", "PtAP", "factor L0", "solve MG", "spectra"]
 SIZES = {2: [32, 64, 96, 128], 3: [6, 8, 10, 12]}
-
-
-def _status(key: str) -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(key):
-                return float(line.split()[1]) / 1024.0  # MB
-    return float("nan")
-
-
-class Stages:
-    """Times and per-rank peaks of the stages run inside `with stages(name):`."""
-
-    def __init__(self, comm):
-        self.comm, self.rows = comm, {}
-
-    def __call__(self, name):
-        return _Stage(self, name)
-
-
-class _Stage:
-    def __init__(self, owner, name):
-        self.owner, self.name = owner, name
-
-    def __enter__(self):
-        from petsc4py import PETSc
-
-        self.owner.comm.barrier()
-        with open("/proc/self/clear_refs", "w") as f:
-            f.write("5")  # reset VmHWM to the current RSS
-        self.rss0 = _status("VmRSS")
-        self.log = PETSc.Log.Stage(self.name)  # -log_view: the cost of each stage
-        self.log.push()
-        self.t0 = time.perf_counter()
-
-    def __exit__(self, *exc):
-        seconds = time.perf_counter() - self.t0
-        self.log.pop()
-        self.owner.comm.barrier()
-        mpi = self.owner.comm.tompi4py()
-        peak = _status("VmHWM")
-        self.owner.rows[self.name] = {"seconds": mpi.allreduce(seconds, op=_max()), "peak_mb": mpi.allgather(peak),
-                                      "own_mb": mpi.allgather(peak - self.rss0),
-                                      "grown_mb": mpi.allgather(_status("VmRSS") - self.rss0)}
-        return False
-
-
-def _max():
-    from mpi4py import MPI
-
-    return MPI.MAX
 
 
 def worker(dim: int, n: int, out: str):
@@ -112,7 +63,7 @@ def worker(dim: int, n: int, out: str):
 
     comm = PETSc.COMM_WORLD
     stage = Stages(comm)
-    base = comm.tompi4py().allreduce(_status("VmRSS"), op=_max())  # the interpreter, numpy, PETSc
+    base = comm.tompi4py().allreduce(status("VmRSS"), op=max_op())  # the interpreter, numpy, PETSc
     shape, horizon = ((2 * n, n), 3.015) if dim == 2 else ((2 * n, n, n), 2.015)
     laws = {0: pc.BondBased(youngs_modulus=bodies.E0)} if dim == 2 else {0: pc.LPS.from_youngs(bodies.E0, 0.25)}
     coarse, method = (2, PreconditionerLocalized(radius=1)) if dim == 2 else (1, PreconditionerLocalized(radius=1, group=2))

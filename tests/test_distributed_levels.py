@@ -143,3 +143,31 @@ def test_no_rank_holds_all_of_the_level_zero_model(PETSc):
         assert rows[1] - rows[0] == 2 * local.n_owned
     finally:
         K0.destroy()
+
+
+def test_multigrid_on_the_distributed_hierarchy(PETSc):
+    """PCMG with the distributed P's: the interpolations equal the serial ones (constrained), and
+    CG takes the same iterations to the same solution as on the serial hierarchy."""
+    from peri_cg.solvers.multigrid import (constrained_interpolation, distributed_constrained_interpolation,
+                                           solve_multigrid, solve_multigrid_distributed)
+
+    disc, keep = _setup("plate-bb-crack")
+    body = disc.body
+    right = np.flatnonzero(body.points[:, 0] > body.points[:, 0].max() - body.h)
+    problem = Problem([Displacement("left", keep, [0.0, 0.0]), Displacement("right", right, [1e-3, None])],
+                      body.volumes, disc.dof, body.points)
+    keep_all = np.union1d(keep, right)
+    serial = _serial(disc, keep_all, 2, 2, 1)
+    with coarsen_distributed(disc, PETSc.COMM_WORLD, 2, keep_all, radius=2, group=1, certify=False) as dist:
+        for fine, coarse in ((0, 1), (1, 2), (0, 2)):
+            P = distributed_constrained_interpolation(dist, problem, fine, coarse, PETSc.COMM_WORLD)
+            try:
+                want = constrained_interpolation(serial, problem, fine, coarse)
+                assert _relative(petsc.gather_matrix(P), want) <= 1e-12
+            finally:
+                P.destroy()
+        mine, stats = solve_multigrid_distributed(dist, problem, PETSc.COMM_WORLD)
+    want, want_stats = solve_multigrid(serial, problem, PETSc.COMM_SELF)
+    assert abs(stats["iterations"] - want_stats["iterations"]) <= 1
+    assert stats["relative_residual"] <= 1e-10
+    assert np.abs(mine.u - want.u).max() <= 1e-8 * np.abs(want.u).max()

@@ -124,6 +124,8 @@ def stiffness_level(disc: Discretization, comm, reach: float | None = None):
     local = disc.local(comm, reach or disc.stencil())
     K_local = stiffness(local.body, local.bonds, disc.materials, disc.mixing, rows=(0, local.n_owned))
     A = partition.distributed_stiffness(local, disc.body.n_nodes, disc.materials, comm, disc.mixing, K_local=K_local)
+    del K_local
+    release_freed_memory()
     return A, local
 
 
@@ -148,14 +150,16 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
     kept_columns = (dof * coarse_of[local.nodes[kept_nodes]][:, None] + np.arange(dof)).ravel()
     P0 = first_guess(body.points[nodes], local.body.points, kept, kept_columns, dof)
     builder = Builder(K_local, local.body.points, kept, P0, parts, body.h * 2**m, body.points.min(axis=0), m, dof)
-    Q = builder.correction(radius, group).tocoo()
-    owned_P0 = P0[: local.n_owned * dof].tocoo()
-    rows = np.concatenate([local.global_dofs(owned_P0.row, dof), local.global_dofs(Q.row, dof)])
-    P = petsc.matrix_from_triplets(rows, np.concatenate([owned_P0.col, Q.col]), np.concatenate([owned_P0.data, Q.data]),
-                                   (body.n_nodes * dof, len(nodes) * dof), dof, comm)
-    del K_local, builder, Q, P0
-    K = K0.PtAP(P)
-    _symmetrize(K)
+    Q = builder.correction(radius, group)
+    # The owned rows of P (local rows 0..n_owned-1 are the global rows first..stop-1) stay here;
+    # only the correctors' rows at ghost nodes travel to their owners.
+    owned = local.n_owned * dof
+    ghost = Q[owned:].tocoo()
+    P = petsc.matrix_from_triplets(local.global_dofs(ghost.row + owned, dof), ghost.col, ghost.data,
+                                   (body.n_nodes * dof, len(nodes) * dof), dof, comm, owned=P0[:owned] + Q[:owned])
+    del K_local, builder, Q, P0, ghost
+    K = _symmetric_copy(K0.PtAP(P))
+    release_freed_memory()
     stats = {"radius": radius, "group": group, "patch_seconds": time.perf_counter() - t0,
              "ghost_nodes": int(comm.tompi4py().allreduce(len(local.nodes) - local.n_owned)),
              "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
@@ -164,14 +168,32 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
     return P, K, stats
 
 
-def _symmetrize(K) -> None:
-    """K <- (K + K^T) / 2: PtAP is symmetric only to round-off."""
+def _symmetric_copy(K):
+    """(K + K^T) / 2 as a new Mat, K destroyed: PtAP is symmetric only to round-off, and on several
+    ranks its result keeps the product's intermediate data for reuse (P^T and K P: 300 MB per rank
+    on a 147k-DOF plate, measured), which a level that is built once does not need."""
     from petsc4py import PETSc
 
-    Kt = K.transpose(PETSc.Mat())  # with out=: petsc4py 3.18 transposes in place otherwise
-    K.axpy(1.0, Kt)
-    K.scale(0.5)
-    Kt.destroy()
+    with petsc.destroying(K, K.transpose(PETSc.Mat())) as (_, Kt):  # with out=: 3.18 transposes in place otherwise
+        S = Kt.duplicate(copy=True)
+        S.axpy(1.0, K)
+    S.scale(0.5)
+    return S
+
+
+def release_freed_memory() -> None:
+    """Give the heap memory freed by a level's build back to the system (glibc's malloc_trim): the
+    patch loop's many small arrays fragment the heap, and glibc would otherwise keep what they
+    freed (on a 147k-DOF plate, 580 MB of a rank's 1.1 GB after level 1), so that every later peak
+    would sit on top of it. A no-op where there is no glibc."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        ctypes.CDLL(name).malloc_trim(0)
+    except (OSError, AttributeError, TypeError):
+        pass
 
 
 def level_bound(K0, P, K, nodes: np.ndarray, dof: int, comm) -> dict:

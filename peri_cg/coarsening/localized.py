@@ -320,7 +320,7 @@ class LocalizedTransfer:
 
 
 DENSE_PATCH = 1500  # patches up to this many DOFs are solved by dense Cholesky (LAPACK), larger by SuperLU
-BATCH_ENTRIES = 2_000_000  # corrector entries gathered (as COO triplets, 24 bytes each) before they are summed
+BATCH_ENTRIES = 250_000  # corrector entries gathered (as COO triplets, 24 bytes each) before they are summed (6 MB: a fixed cost per rank)
 CACHE_BYTES = 2**29  # factorizations kept for reuse (patches with the same matrix: translated interiors)
 
 

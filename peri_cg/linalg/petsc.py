@@ -152,28 +152,31 @@ def gather_matrix(A) -> sp.csr_matrix:
 
 
 def matrix_from_triplets(rows: np.ndarray, cols: np.ndarray, values: np.ndarray, shape: tuple[int, int],
-                         block_size: int, comm):
-    """PETSc AIJ from entries that any rank may hold (duplicates are summed): each entry is sent to
-    the rank owning its row (rows and columns split by node ranges of `block_size` DOFs), summed
-    there, and the rows are created in one piece."""
+                         block_size: int, comm, owned: sp.csr_matrix | None = None):
+    """PETSc AIJ from entries that any rank may hold (duplicates are summed): this rank's own rows
+    `owned` (CSR, global columns; optional) plus triplets (global rows and columns) that may belong
+    to any rank, each sent to the rank owning its row. Rows and columns are split by node ranges
+    of `block_size` DOFs. Only the triplets travel: give a rank's own rows as `owned`."""
     PETSc = _petsc()
     n_rows, n_cols = shape
     size = comm.getSize()
     if size > 1:
         owner = np.searchsorted(node_starts(n_rows // block_size, size)[1:-1] * block_size, rows, side="right")
         order = np.argsort(owner, kind="stable")
-        counts = np.bincount(owner, minlength=size)
-        split = np.cumsum(counts)[:-1]
+        split = np.cumsum(np.bincount(owner, minlength=size))[:-1]
         outgoing = [np.split(a[order], split) for a in (rows, cols, values)]
         incoming = comm.tompi4py().alltoall([tuple(part[r] for part in outgoing) for r in range(size)])
+        del outgoing, order, owner
         rows, cols, values = (np.concatenate([piece[j] for piece in incoming]) for j in range(3))
+        del incoming
     r0, r1 = (b * block_size for b in node_range(n_rows // block_size, comm))
     c0, c1 = (b * block_size for b in node_range(n_cols // block_size, comm))
     local = sp.csr_matrix((values, (rows - r0, cols)), shape=(r1 - r0, n_cols))
+    if owned is not None:
+        local = sp.csr_matrix(local + owned)
     local.sum_duplicates()
     local.sort_indices()
     csr = (local.indptr.astype(PETSc.IntType), local.indices.astype(PETSc.IntType), local.data)
     A = PETSc.Mat().createAIJ(((r1 - r0, n_rows), (c1 - c0, n_cols)), bsize=block_size, csr=csr, comm=comm)
     A.assemble()
     return A
-

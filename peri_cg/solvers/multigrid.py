@@ -248,3 +248,54 @@ def solve_multigrid(hierarchy, problem: Problem, comm, prefix: str = "mg_", leve
                                    {"pc_type": "mg", **MG_DEFAULTS})
     stats["levels"] = chosen
     return solution, stats
+
+
+def distributed_constrained_interpolation(hierarchy, problem: Problem, fine: int, coarse: int, comm):
+    """`constrained_interpolation` of a distributed hierarchy (coarsening/distributed.py), built
+    from each rank's rows of P^{0<-coarse} without gathering them: the rows at the nodes of level
+    `fine`, restricted to the free DOFs, plus the identity between the constrained DOFs; laid out
+    by the node ranges of the two levels."""
+    lf, lc = hierarchy.solver_level(fine), hierarchy.solver_level(coarse)
+    dof = lc.dof
+    P = hierarchy.levels[coarse].P
+    first, _ = P.getOwnershipRange()
+    indptr, indices, data = P.getValuesCSR()
+    rows = first + np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+    if fine > 0:  # level-0 DOFs to level-`fine` DOFs; the rows of other nodes are not on that level
+        position = np.full(hierarchy.levels[0].nodes.size, -1, dtype=np.int64)
+        position[lf.nodes] = np.arange(lf.n_nodes)
+        node = position[rows // dof]
+        on_level = node >= 0
+        rows, indices, data = dof * node[on_level] + rows[on_level] % dof, indices[on_level], data[on_level]
+    fixed_f, fixed_c = problem.constraints(lf)[0], problem.constraints(lc)[0]
+    keep_f, keep_c = np.ones(lf.n_dofs, dtype=bool), np.ones(lc.n_dofs, dtype=bool)
+    keep_f[fixed_f], keep_c[fixed_c] = False, False
+    free = keep_f[rows] & keep_c[indices] & (data != 0)
+    rows, indices, data = rows[free], indices[free], data[free]
+    if comm.getRank() == 0:  # the identity between constrained DOFs, once
+        rows = np.concatenate([rows, dof * lf.local(lc.nodes[fixed_c // dof]) + fixed_c % dof])
+        indices = np.concatenate([indices, fixed_c])
+        data = np.concatenate([data, np.ones(len(fixed_c))])
+    return pp.matrix_from_triplets(rows, indices, data, (lf.n_dofs, lc.n_dofs), dof, comm)
+
+
+def solve_multigrid_distributed(hierarchy, problem: Problem, comm, prefix: str = "mg_",
+                                levels: Sequence[int] | None = None, rtol: float = 1e-10) -> tuple[Solution, dict]:
+    """`solve_multigrid` on a distributed hierarchy: K^0 and every interpolation are the
+    hierarchy's own PETSc Mats across the ranks (no rank gathers K^0 or P)."""
+    chosen = mg_levels(hierarchy, levels)
+
+    def configure(ksp, A, owned):
+        pc = ksp.getPC()
+        pc.setType("mg")
+        pc.setMGLevels(len(chosen))
+        coarse_to_fine = chosen[::-1]
+        for l in range(1, len(chosen)):
+            owned.append(distributed_constrained_interpolation(hierarchy, problem, coarse_to_fine[l],
+                                                               coarse_to_fine[l - 1], comm))
+            pc.setMGInterpolation(l, owned[-1])
+
+    solution, stats = krylov_solve(hierarchy.solver_level(0), problem, comm, prefix, configure, rtol,
+                                   {"pc_type": "mg", **MG_DEFAULTS})
+    stats["levels"] = chosen
+    return solution, stats
