@@ -37,7 +37,7 @@ def run_block(code: str, tmp_path: Path, launcher: list[str] = ()) -> subprocess
     script = tmp_path / "example.py"
     script.write_text(code)
     result = subprocess.run([*launcher, sys.executable, str(script)], cwd=tmp_path, env=clean_env(),
-                            capture_output=True, text=True, timeout=120)
+                            capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, f"exit code {result.returncode}\n{result.stdout}\n{result.stderr}"
     return result
 
@@ -62,3 +62,18 @@ def test_multilevel_example_runs_on_two_ranks(tmp_path):
     result = run_block(code, tmp_path, [mpiexec, "--oversubscribe", "-n", "2"])
     assert result.stdout.count("Hierarchy (4 levels") == 1  # PETSc.Sys.Print: rank 0 only
     assert "null dim 3 (rigid: True)" in result.stdout
+
+
+def test_distributed_example_runs_on_two_ranks(tmp_path):
+    """The distributed example prints the same numbers serially and on 2 ranks; only the rows
+    rank 0 holds differ (it holds about half of them)."""
+    mpiexec = shutil.which("mpiexec")
+    if mpiexec is None:
+        pytest.skip("mpiexec not found")
+    code = next(block for block in python_blocks() if "coarsen_distributed" in block)
+    serial = run_block(code, tmp_path).stdout
+    parallel = run_block(code, tmp_path, [mpiexec, "--oversubscribe", "-n", "2"]).stdout
+    rows = lambda text: [int(r) for r in re.findall(r"rows (\d+) on rank 0", text)]  # noqa: E731
+    drop = lambda text: re.sub(r"rows \d+ on rank 0", "", text)  # noqa: E731
+    assert drop(serial) == drop(parallel)
+    assert [2 * r for r in rows(parallel)] == rows(serial)

@@ -4,11 +4,10 @@ scripts/serial_parallel.py).
 
 Each run is a fresh process (``python -m peri_cg run``), so this test is not marked ``mpi``: it runs
 in the serial suite and launches mpiexec itself (under ``mpiexec -n 2 pytest -m mpi`` it is
-deselected). The scenes are the cheapest that agree to 1e-12: plate_hole_2d and heat_crack_2d on 2
-ranks, and heat_crack_2d also on 3 (oversubscribed). bar_1d is left out: its level-0 reaction
-(-1000.0000000185 N serially, -1000.0000000173 N on 2 ranks, against an exact 1000 N) differs by
-1.2e-12, a tenth of its own round-off; see scripts/serial_parallel.py and its report.
-About 40 s on 2 cores.
+deselected). The scenes are the cheapest: bar_1d, plate_hole_2d and heat_crack_2d on 2 ranks, and
+heat_crack_2d also on 3 (oversubscribed); scripts/serial_parallel.py runs every shipped scene. bar_1d's
+level-0 reaction agreed only to 1.2e-12 before the reactions and refinement residuals were formed in
+extended precision (solvers/problem.py), 8e-16 since. About 50 s on 2 cores.
 """
 from __future__ import annotations
 
@@ -40,8 +39,8 @@ def serial_reports(tmp_path_factory):
     return get
 
 
-@pytest.mark.parametrize("name, ranks", [("heat_crack_2d", 2), ("heat_crack_2d", 3), ("plate_hole_2d", 2)],
-                         ids=["heat_crack_2d-n2", "heat_crack_2d-n3", "plate_hole_2d-n2"])
+@pytest.mark.parametrize("name, ranks", [("bar_1d", 2), ("heat_crack_2d", 2), ("heat_crack_2d", 3), ("plate_hole_2d", 2)],
+                         ids=["bar_1d-n2", "heat_crack_2d-n2", "heat_crack_2d-n3", "plate_hole_2d-n2"])
 def test_serial_equals_parallel(serial_reports, tmp_path, name, ranks):
     serial = serial_reports(name)
     parallel = agreement.run_scene(SCENES / f"{name}.toml", tmp_path / f"ranks{ranks}", ranks, timeout=300)[0]
