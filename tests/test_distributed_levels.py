@@ -166,8 +166,10 @@ def test_multigrid_on_the_distributed_hierarchy(PETSc):
                 assert _relative(petsc.gather_matrix(P), want) <= 1e-12
             finally:
                 P.destroy()
-        mine, stats = solve_multigrid_distributed(dist, problem, PETSc.COMM_WORLD)
-    want, want_stats = solve_multigrid(serial, problem, PETSc.COMM_SELF)
-    assert abs(stats["iterations"] - want_stats["iterations"]) <= 1
-    assert stats["relative_residual"] <= 1e-10
-    assert np.abs(mine.u - want.u).max() <= 1e-8 * np.abs(want.u).max()
+        runs = [(solve_multigrid_distributed(dist, problem, PETSc.COMM_WORLD, levels=levels),
+                 solve_multigrid(serial, problem, PETSc.COMM_SELF, levels=levels)) for levels in (None, [0, 2])]
+    # [0, 2]: the coarse operator is the hierarchy's K^2, not a Galerkin product: the same operator.
+    for (mine, stats), (want, want_stats) in runs:
+        assert abs(stats["iterations"] - want_stats["iterations"]) <= 1
+        assert stats["relative_residual"] <= 1e-10
+        assert np.abs(mine.u - want.u).max() <= 1e-8 * np.abs(want.u).max()

@@ -282,8 +282,16 @@ def distributed_constrained_interpolation(hierarchy, problem: Problem, fine: int
 def solve_multigrid_distributed(hierarchy, problem: Problem, comm, prefix: str = "mg_",
                                 levels: Sequence[int] | None = None, rtol: float = 1e-10) -> tuple[Solution, dict]:
     """`solve_multigrid` on a distributed hierarchy: K^0 and every interpolation are the
-    hierarchy's own PETSc Mats across the ranks (no rank gathers K^0 or P)."""
+    hierarchy's own PETSc Mats across the ranks (no rank gathers K^0 or P).
+
+    A two-level cycle (levels=[0, m]) takes the hierarchy's K^m as its coarse operator instead of
+    a Galerkin product: P^{0<-m} has identity rows at the retained DOFs, so P~^T A P~ is K^m with
+    its constrained rows and columns replaced by the identity, which is what the coarse level gets
+    (no MatPtAP in the set-up: on 2 ranks its product data were most of the solve's memory)."""
+    from petsc4py import PETSc
+
     chosen = mg_levels(hierarchy, levels)
+    two_level = len(chosen) == 2
 
     def configure(ksp, A, owned):
         pc = ksp.getPC()
@@ -294,8 +302,19 @@ def solve_multigrid_distributed(hierarchy, problem: Problem, comm, prefix: str =
             owned.append(distributed_constrained_interpolation(hierarchy, problem, coarse_to_fine[l],
                                                                coarse_to_fine[l - 1], comm))
             pc.setMGInterpolation(l, owned[-1])
+        if two_level:
+            coarse = hierarchy.solver_level(chosen[-1])
+            fixed = problem.constraints(coarse)[0]
+            Am = hierarchy.levels[chosen[-1]].K.duplicate(copy=True)
+            owned.append(Am)
+            lo, hi = Am.getOwnershipRange()
+            Am.zeroRowsColumns(fixed[(fixed >= lo) & (fixed < hi)].astype(PETSc.IntType), diag=1.0)
+            pc.getMGCoarseSolve().setOperators(Am)
+            pc.getMGSmoother(1).setOperators(A)  # the finest level: the constrained K^0
 
-    solution, stats = krylov_solve(hierarchy.solver_level(0), problem, comm, prefix, configure, rtol,
-                                   {"pc_type": "mg", **MG_DEFAULTS})
+    defaults = {"pc_type": "mg", **MG_DEFAULTS}
+    if two_level:
+        defaults["pc_mg_galerkin"] = "none"
+    solution, stats = krylov_solve(hierarchy.solver_level(0), problem, comm, prefix, configure, rtol, defaults)
     stats["levels"] = chosen
     return solution, stats
