@@ -34,6 +34,7 @@ the options prefix and PETSc's reason. Under MPI each rank owns a contiguous blo
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from typing import Sequence
 
@@ -45,6 +46,8 @@ from peri_cg.linalg import petsc as pp
 from peri_cg.linalg.mumps import check_mumps, mumps_factor
 from peri_cg.model import pieces
 from peri_cg.solvers.systems import System, in_place_system, matrix_free_system, reduced_system, singular
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -281,9 +284,20 @@ def _ksp_solve(system: System, index: int, prefix: str, comm, refinement_steps: 
     into `out` (default: A.mult in working precision)."""
     from petsc4py import PETSc
 
-    with pp.destroying(PETSc.KSP().create(comm)) as ksp:
-        with pp.destroying(_configure(ksp, system, index, prefix)) as factor:
-            _factor(ksp, factor, index, prefix)
+    for workspace in WORKSPACE_RETRIES:
+        with pp.destroying(PETSc.KSP().create(comm)) as ksp, \
+                pp.destroying(_configure(ksp, system, index, prefix)) as factor:
+            if workspace is not None and factor is not None:
+                factor.setMumpsIcntl(14, workspace)
+            try:
+                _factor(ksp, factor, index, prefix)
+            except SolverError:
+                if (factor is None or factor.getMumpsInfog(1) not in WORKSPACE_ERRORS
+                        or workspace == WORKSPACE_RETRIES[-1]):
+                    raise
+                log.info("level %d: MUMPS workspace too small (INFOG(1) = %d); factoring again with ICNTL(14) = %d",
+                         index, factor.getMumpsInfog(1), WORKSPACE_RETRIES[WORKSPACE_RETRIES.index(workspace) + 1])
+                continue
             _run(ksp, system.b, system.x, index, prefix)
             iterations = ksp.getIterationNumber()
             if ksp.getType() == "preonly" and refinement_steps > 0:
@@ -297,6 +311,13 @@ def _ksp_solve(system: System, index: int, prefix: str, comm, refinement_steps: 
                         _run(ksp, r, correction, index, prefix)
                         system.x.axpy(1.0, correction)
             return system.full(system.x), iterations
+
+
+# MUMPS's estimate of its workspace can fall short when pivots are delayed (null-pivot detection,
+# several processes: INFOG(1) = -9 on 3 oversubscribed ranks for heat_crack_2d's level 0, measured);
+# the factorization is then repeated with ICNTL(14), MUMPS's extra workspace in percent (default 20).
+WORKSPACE_ERRORS = (-8, -9, -11, -14, -15, -17, -20)
+WORKSPACE_RETRIES = (None, 100, 400)
 
 
 def solve(level: Level, problem: Problem, comm, prefix: str = "solve_", refinement_steps: int = 1,
