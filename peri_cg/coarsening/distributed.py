@@ -1,16 +1,17 @@
 """Distributed hierarchies (issue 12, item 2): K^0 and every localized level built and held across
 the ranks; no rank ever holds all of K^0, of P or of K^m.
 
-The localized prolongation P = P_0 + sum_G Q_G (coarsening/localized.py) is a sum over the
-rank-one terms of K^0 (bonds, LPS families), and each corrector Q_G is linear in its terms: the
-terms of a group may be split among ranks and their correctors added. So each rank
+The localized prolongation P = P_0 + sum_G Q_G (coarsening/localized.py) is a sum of one
+corrector per group G of cells, and each corrector depends only on its group's terms (bonds, LPS
+families) and on its patch. So each group is computed on one rank, exactly as serially, and each
+rank
 
-1. builds its local model (model/partition.py) with ghosts out to `patch_reach`: every patch of
-   every group that holds one of its terms, plus the stencil that makes those rows of K^0 exact;
+1. builds its local model (model/partition.py) with ghosts out to `patch_reach`: the patch and
+   the terms of every group it owns, plus the stencil that makes those rows of K^0 exact;
 2. computes the correctors of the groups it owns (a group belongs to the rank of the node nearest
    its centre), over patches that reach into its ghost layer;
-3. sends each row of P (its owned rows of P_0, and every row of its correctors) to the rank that
-   owns the row, where the contributions are summed (`petsc.matrix_from_triplets`).
+3. keeps its owned rows of P_0 + Q and sends the correctors' rows at ghost nodes to the ranks
+   that own them, where they are added (`petsc.matrix_from_triplets`).
 
 P is an MPIAIJ (rows: the level-0 node ranges, columns: the level-m node ranges), and
 K^m = P^T K^0 P is PETSc's MatPtAP. Node selection, volumes and masses are computed on every rank
