@@ -49,6 +49,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from peri_cg.files import scene_toml  # noqa: E402
 from peri_cg.studies import agreement  # noqa: E402
 
 SCENES = ROOT / "data" / "scenes"
@@ -112,32 +113,6 @@ def reduced_scene(data: dict, f: float) -> dict:
     return data
 
 
-def _toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
-    raise TypeError(type(value))
-
-
-def to_toml(data: dict) -> str:
-    """TOML text of a scene: top-level tables and arrays of tables, nested tables inline."""
-    lines = []
-    for name, value in data.items():
-        tables = value if isinstance(value, list) else [value]
-        for table in tables:
-            lines.append(f"[[{name}]]" if isinstance(value, list) else f"[{name}]")
-            lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
-            lines.append("")
-    return "\n".join(lines)
-
-
 def scene_file(name: str, workdir: Path) -> tuple[Path, str]:
     """(the scene to run, a label): the shipped file, or its reduced copy in workdir."""
     path = SCENES / f"{name}.toml"
@@ -146,7 +121,7 @@ def scene_file(name: str, workdir: Path) -> tuple[Path, str]:
     with open(path, "rb") as handle:
         data = tomllib.load(handle)
     copy = workdir / f"{name}_reduced.toml"
-    copy.write_text(to_toml(reduced_scene(data, REDUCED[name])))
+    copy.write_text(scene_toml.dumps(reduced_scene(data, REDUCED[name])))
     return copy, f"{name} (reduced)"
 
 

@@ -23,6 +23,7 @@ import meshio
 import numpy as np
 import pytest
 
+from peri_cg.files import scene_toml
 from test_cli import clean_env, peri_cg_command
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,33 +33,6 @@ pytestmark = [pytest.mark.petsc, pytest.mark.usefixtures("PETSc")]
 
 
 # --- scenes as dicts, written as TOML ----------------------------------------------------------
-
-def _toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    if isinstance(value, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + " }"
-    raise TypeError(value)
-
-
-def dump_toml(data: dict) -> str:
-    """TOML for a scene dict: tables, arrays of tables, inline tables for nested values."""
-    lines = []
-    for section, value in data.items():
-        entries = value if isinstance(value, list) else [value]
-        header = f"[[{section}]]" if isinstance(value, list) else f"[{section}]"
-        for entry in entries:
-            lines.append(header)
-            lines += [f"{k} = {_toml_value(v)}" for k, v in entry.items()]
-            lines.append("")
-    return "\n".join(lines)
-
 
 def base_scene(**outputs) -> dict:
     """A 2D bond-based plate 0.8 x 0.4 (16 x 8 nodes), clamped on the left, pulled on the right."""
@@ -88,7 +62,7 @@ def composite_scene(**outputs) -> dict:
 def write_scene(directory: Path, data: dict, name: str = "scene.toml") -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / name
-    path.write_text(dump_toml(data))
+    path.write_text(scene_toml.dumps(data))
     assert tomllib.loads(path.read_text()) == data  # the writer round-trips
     return path
 
@@ -228,7 +202,7 @@ def bad_runs(tmp_path_factory):
         directory = root / name
         directory.mkdir()
         path = directory / "bad.toml"
-        path.write_text(dump_toml(data))
+        path.write_text(scene_toml.dumps(data))
         paths[name] = path
         if name not in IN_PROCESS:
             jobs[name] = ("run", path, "--out", directory / "out")
