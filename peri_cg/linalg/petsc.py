@@ -160,15 +160,19 @@ def matrix_from_triplets(rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
     PETSc = _petsc()
     n_rows, n_cols = shape
     size = comm.getSize()
-    if size > 1:
+    if size > 1:  # the entries of other ranks' rows travel; this rank's stay (no pickled copy)
         owner = np.searchsorted(node_starts(n_rows // block_size, size)[1:-1] * block_size, rows, side="right")
-        order = np.argsort(owner, kind="stable")
-        split = np.cumsum(np.bincount(owner, minlength=size))[:-1]
+        rank = comm.getRank()
+        away = np.flatnonzero(owner != rank)
+        order = away[np.argsort(owner[away], kind="stable")]
+        split = np.cumsum(np.bincount(owner[away], minlength=size))[:-1]
         outgoing = [np.split(a[order], split) for a in (rows, cols, values)]
         incoming = comm.tompi4py().alltoall([tuple(part[r] for part in outgoing) for r in range(size)])
-        del outgoing, order, owner
-        rows, cols, values = (np.concatenate([piece[j] for piece in incoming]) for j in range(3))
-        del incoming
+        here = owner == rank
+        del outgoing, order, away, owner
+        rows, cols, values = (np.concatenate([a[here]] + [piece[j] for piece in incoming])
+                              for j, a in enumerate((rows, cols, values)))
+        del incoming, here
     r0, r1 = (b * block_size for b in node_range(n_rows // block_size, comm))
     c0, c1 = (b * block_size for b in node_range(n_cols // block_size, comm))
     local = sp.csr_matrix((values, (rows - r0, cols)), shape=(r1 - r0, n_cols))
