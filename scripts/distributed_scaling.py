@@ -34,6 +34,7 @@ import time
 
 import numpy as np
 
+from peri_cg.files.cache import atomic_text
 from peri_cg.studies.footprint import Stages, max_op, status
 
 BEGIN, END = "<!-- distributed:begin -->", "<!-- distributed:end -->"
@@ -160,16 +161,11 @@ def tables(results: list[dict]) -> str:
 
 
 def write_between(path: str, text: str):
+    """Replace what lies between the markers BEGIN and END of the file with `text` (atomically)."""
     with open(path) as f:
-        doc = f.read()
-    if BEGIN not in doc:
-        doc = doc.rstrip() + f"\n\n{BEGIN}\n{END}\n"
-    head, rest = doc.split(BEGIN, 1)
+        head, rest = f.read().split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(head + BEGIN + "\n" + text + END + tail)
-    os.replace(tmp, path)
+    atomic_text(path, head + BEGIN + "\n" + text + END + tail)
 
 
 def main():

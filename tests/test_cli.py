@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -23,10 +22,9 @@ def clean_env() -> dict:
     If PETSc was initialized in this process (other tests do), Open MPI's singleton start may have
     left OMPI_/PMIX_ variables that would make a child think it belongs to this job.
     """
-    env = {key: value for key, value in os.environ.items()
-           if not key.startswith(("OMPI_", "PMIX_", "PMI_", "ORTE_", "OPAL_", "HYDRA_"))}
-    env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")  # CI runs as root
-    return env
+    from peri_cg.studies.agreement import child_env
+
+    return child_env()
 
 
 def peri_cg_command() -> list[str]:

@@ -37,7 +37,7 @@ def _setup(name):
     body, law, cracks, correction = CASES[name]()
     horizon = (2.015 if body.dim == 3 else 3.015) * body.h
     disc = Discretization(body, horizon, law, cracks, correction)
-    keep = np.flatnonzero(body.points[:, 0] < body.h) if body.dim else None
+    keep = np.flatnonzero(body.points[:, 0] < body.h)
     return disc, keep
 
 
@@ -173,3 +173,12 @@ def test_multigrid_on_the_distributed_hierarchy(PETSc):
         assert abs(stats["iterations"] - want_stats["iterations"]) <= 1
         assert stats["relative_residual"] <= 1e-10
         assert np.abs(mine.u - want.u).max() <= 1e-8 * np.abs(want.u).max()
+
+
+@pytest.mark.parametrize("knobs", [{"radius": 0}, {"radius": 2.5}, {"group": -1}])
+def test_bad_knobs_are_refused_before_any_work(PETSc, knobs):
+    """The distributed route checks its radius and group as the serial method does."""
+    disc, keep = _setup("plate-bb-crack")
+    with pytest.raises(pc.InputError, match="whole number >= 1") as error:
+        coarsen_distributed(disc, PETSc.COMM_WORLD, 1, keep, **{"radius": 2, **knobs}, certify=False)
+    assert error.value.field == f"coarsening.{next(iter(knobs))}"

@@ -6,7 +6,6 @@ Each block is written to a file in a temporary directory and run there with this
 """
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import subprocess
@@ -14,6 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from test_cli import clean_env
 
 pytestmark = pytest.mark.petsc
 
@@ -23,14 +24,6 @@ MULTILEVEL = "The seed's study in a few lines"
 
 def python_blocks() -> list[str]:
     return re.findall(r"^```python\n(.*?)^```$", API.read_text(), flags=re.M | re.S)
-
-
-def clean_env() -> dict:
-    """This environment without the MPI launcher variables a PETSc-initialized pytest may carry."""
-    env = {key: value for key, value in os.environ.items()
-           if not key.startswith(("OMPI_", "PMIX_", "PMI_", "ORTE_", "OPAL_", "HYDRA_"))}
-    env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
-    return env
 
 
 def run_block(code: str, tmp_path: Path, launcher: list[str] = ()) -> subprocess.CompletedProcess:

@@ -76,16 +76,12 @@ def test_distributed_hierarchy_on_three_ranks():
     """The distributed assembly and levels (tests/test_partition.py, tests/test_distributed_levels.py)
     on 3 ranks, oversubscribed: each compares its distributed result with an independent serial one
     in the same process (make test-mpi runs them on 2)."""
-    import os
     import subprocess
     import sys
 
     tests = Path(__file__).resolve().parent
-    env = {key: value for key, value in os.environ.items()
-           if not key.startswith(("OMPI_", "PMIX_", "PMI_", "ORTE_", "OPAL_", "HYDRA_"))}
-    env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
     cmd = [agreement.mpiexec(), "--oversubscribe", "-n", "3", sys.executable, "-m", "pytest", "-q", "--color=no",
            "-p", "no:cacheprovider", "-m", "mpi", str(tests / "test_partition.py"), str(tests / "test_distributed_levels.py")]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=tests.parent)
+    proc = subprocess.run(cmd, env=agreement.child_env(), capture_output=True, text=True, timeout=600, cwd=tests.parent)
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
     assert " passed" in proc.stdout and "failed" not in proc.stdout

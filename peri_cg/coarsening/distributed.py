@@ -34,7 +34,8 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from peri_cg.coarsening.localized import DEFAULT_RADIUS, ROUNDOFF, Builder, first_guess
+from peri_cg.coarsening.interpolation import first_guess
+from peri_cg.coarsening.localized import DEFAULT_RADIUS, Builder, Localized, certificate
 from peri_cg.coarsening.selection import level_nodes
 from peri_cg.errors import InputError
 from peri_cg.linalg import petsc
@@ -123,9 +124,7 @@ def owned_terms(parts: StiffnessParts, body: Body, cell: float, group: int, comm
 def stiffness_level(disc: Discretization, comm, reach: float | None = None):
     """(K^0 as a distributed PETSc Mat, the local model it came from)."""
     local = disc.local(comm, reach or disc.stencil())
-    K_local = stiffness(local.body, local.bonds, disc.materials, disc.mixing, rows=(0, local.n_owned))
-    A = partition.distributed_stiffness(local, disc.body.n_nodes, disc.materials, comm, disc.mixing, K_local=K_local)
-    del K_local
+    A = partition.distributed_stiffness(local, disc.body.n_nodes, disc.materials, comm, disc.mixing)
     release_freed_memory()
     return A, local
 
@@ -136,6 +135,7 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
     `comm` from the distributed K^0 (see the module docstring). `certify` adds the error bound."""
     from petsc4py import PETSc
 
+    Localized(radius=radius, group=group)  # the same checks of the knobs: InputError naming the field
     t0 = time.perf_counter()
     body, dof = disc.body, disc.dof
     group = group or max(1, radius // 2)
@@ -214,12 +214,8 @@ def level_bound(K0, P, K, nodes: np.ndarray, dof: int, comm) -> dict:
     index_set = PETSc.IS().createGeneral(owned_free, comm=comm)
     with petsc.destroying(index_set, K0.createSubMatrix(index_set, index_set)) as (_, K_ff):
         lam_min = certified_lambda_min_mat(K_ff)
-    absolute = norm_R**2 / lam_min
     top = extreme_eigenvalue(K, largest=True)
-    relative = absolute / (top - absolute) + ROUNDOFF if top > absolute else float("inf")
-    return {"error_bound": float(relative), "error_bound_absolute": float(absolute),
-            "transfer_bound": float(norm_R / lam_min), "lambda_min_ff": float(lam_min),
-            "lambda_max": top, "residual_norm": float(norm_R)}
+    return dict(certificate(norm_R, lam_min, top), lambda_max=top)
 
 
 class DistributedHierarchy:
@@ -273,6 +269,7 @@ def coarsen_distributed(disc: Discretization, comm, levels: int, keep: Sequence[
     from level 0, as the serial localized method), at a fixed `radius` and `group`."""
     if not isinstance(levels, (int, np.integer)) or levels < 0:
         raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
+    Localized(radius=radius, group=group)  # the knobs checked before K^0 is assembled
     K0, local = stiffness_level(disc, comm)
     out = []
     try:

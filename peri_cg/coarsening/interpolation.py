@@ -85,3 +85,15 @@ def _interval_weights(coarse: np.ndarray, fine: np.ndarray) -> sp.csr_matrix:
 def expand(W: sp.spmatrix, dof: int) -> sp.csr_matrix:
     """Node weights to interleaved DOFs: W (x) I_dof."""
     return sp.csr_matrix(sp.kron(W, sp.identity(dof), format="csr"))
+
+
+def first_guess(coarse_points: np.ndarray, points: np.ndarray, kept: np.ndarray, kept_columns: np.ndarray,
+                dof: int) -> sp.csr_matrix:
+    """P_0: linear interpolation from the level-m nodes at `coarse_points` to `points`, with exact
+    identity rows at the retained DOFs `kept` (column `kept_columns`; the interpolation gives them
+    up to round-off). Columns: the level-m DOFs."""
+    interpolated = expand(linear_weights(coarse_points, points), dof)
+    is_free = np.ones(interpolated.shape[0])
+    is_free[kept] = 0.0
+    identity = sp.csr_matrix((np.ones(len(kept)), (kept, kept_columns)), shape=interpolated.shape)
+    return sp.csr_matrix(sp.diags(is_free) @ interpolated + identity)

@@ -48,7 +48,7 @@ from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from peri_cg.coarsening.base import Coarsener, LevelBuild
-from peri_cg.coarsening.interpolation import expand, linear_weights
+from peri_cg.coarsening.interpolation import first_guess
 from peri_cg.errors import InputError
 from peri_cg.linalg.bounds import certified_lambda_min, norm_upper
 from peri_cg.linalg.operator import LevelOperator, SparseOperator, as_operator
@@ -282,15 +282,22 @@ class Builder:
         R = KP[self.free]
         norm_R = norm_upper(R)
         lam_min = self.lambda_min()
-        absolute = norm_R**2 / lam_min
         K = sp.csr_matrix(P.T @ KP)
         self.coarse = sp.csr_matrix(0.5 * (K + K.T))
-        # ||K*|| >= lambda_max(K^m) - absolute, and a Lanczos Ritz value lies below lambda_max(K^m).
+        # A Lanczos Ritz value lies below lambda_max(K^m).
         top = float(spla.eigsh(K, k=1, which="LA", tol=1e-6, return_eigenvectors=False)[0])
-        relative = absolute / (top - absolute) + ROUNDOFF if top > absolute else float("inf")
-        return {"error_bound": float(relative), "error_bound_absolute": float(absolute),
-                "transfer_bound": float(norm_R / lam_min), "lambda_min_ff": float(lam_min),
-                "residual_norm": float(norm_R)}
+        return certificate(norm_R, lam_min, top)
+
+
+def certificate(norm_R: float, lam_min: float, top: float) -> dict:
+    """The level's bounds (module docstring) from an upper bound of ||R||_2, a certified lower
+    bound of lambda_min(K_ff) and a lower bound `top` of lambda_max(K^m): ||K^m - K*||_2 <=
+    norm_R^2 / lam_min = absolute, and ||K*|| >= top - absolute."""
+    absolute = norm_R**2 / lam_min
+    relative = absolute / (top - absolute) + ROUNDOFF if top > absolute else float("inf")
+    return {"error_bound": float(relative), "error_bound_absolute": float(absolute),
+            "transfer_bound": float(norm_R / lam_min), "lambda_min_ff": float(lam_min),
+            "residual_norm": float(norm_R)}
 
 
 class LocalizedTransfer:
@@ -370,18 +377,6 @@ def _factor(A: sp.csr_matrix):
         return (lambda rhs: la.cho_solve(cho, rhs, check_finite=False)), A.shape[0] ** 2 * 8
     lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
     return lu.solve, 12 * (lu.L.nnz + lu.U.nnz)
-
-
-def first_guess(coarse_points: np.ndarray, points: np.ndarray, kept: np.ndarray, kept_columns: np.ndarray,
-                dof: int) -> sp.csr_matrix:
-    """P_0: linear interpolation from the level-m nodes at `coarse_points` to `points`, with exact
-    identity rows at the retained DOFs `kept` (column `kept_columns`; the interpolation gives them
-    up to round-off). Columns: the level-m DOFs."""
-    interpolated = expand(linear_weights(coarse_points, points), dof)
-    is_free = np.ones(interpolated.shape[0])
-    is_free[kept] = 0.0
-    identity = sp.csr_matrix((np.ones(len(kept)), (kept, kept_columns)), shape=interpolated.shape)
-    return sp.csr_matrix(sp.diags(is_free) @ interpolated + identity)
 
 
 def _cell_keys(index: np.ndarray) -> np.ndarray:

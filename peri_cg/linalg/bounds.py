@@ -41,9 +41,13 @@ def certified_lambda_min(A: sp.spmatrix) -> float:
     with warnings.catch_warnings():  # an unconverged estimate is fine: the inertia check certifies sigma
         warnings.simplefilter("ignore", UserWarning)
         values, _ = spla.lobpcg(A, X, M=M, largest=False, tol=1e-4, maxiter=200)
-    sigma = 0.9 * float(values[0])
+    return _certified_below(0.9 * float(values[0]), lambda sigma: negative_eigenvalues(A, sigma))
+
+
+def _certified_below(sigma: float, count_below) -> float:
+    """sigma, halved until `count_below(sigma)` (the eigenvalues below it, by inertia) is 0."""
     for _ in range(30):
-        if negative_eigenvalues(A, sigma) == 0:
+        if sigma > 0 and count_below(sigma) == 0:
             return sigma
         sigma *= 0.5
     raise NumericalError("could not certify a positive smallest eigenvalue of K_ff: it is singular or nearly so")
@@ -104,37 +108,16 @@ def extreme_eigenvalue(A, largest: bool, tol: float = 1e-12) -> float:
 
 def negative_eigenvalues_mat(A, shift: float) -> int:
     """`mumps.negative_eigenvalues` of a distributed PETSc Mat: the negative pivots of the MUMPS
-    LDL^T of A - shift I (ICNTL(13) = 1: the root front is not factored by ScaLAPACK, whose
-    pivots MUMPS does not count)."""
-    from petsc4py import PETSc
-
-    from peri_cg.errors import SolverError
+    LDL^T of A - shift I, on A's communicator."""
+    from peri_cg.linalg.mumps import negative_pivots
     from peri_cg.linalg.petsc import destroying
 
-    B = A.duplicate(copy=True)
-    B.shift(-shift)
-    pc = PETSc.PC().create(A.getComm())
-    with destroying(pc, B):
-        pc.setOperators(B)
-        pc.setType("cholesky")
-        pc.setFactorSolverType("mumps")
-        pc.setFactorSetUpSolverType()
-        F = pc.getFactorMatrix()
-        F.setMumpsIcntl(13, 1)
-        try:
-            pc.setUp()
-        except PETSc.Error as error:
-            raise SolverError(f"MUMPS LDL^T of a shifted matrix failed: INFOG(1) = {F.getMumpsInfog(1)}") from error
-        negative = int(F.getMumpsInfog(12))
-    return negative
+    with destroying(A.duplicate(copy=True)) as B:
+        B.shift(-shift)
+        return negative_pivots(B)
 
 
 def certified_lambda_min_mat(A) -> float:
     """`certified_lambda_min` of a distributed SPD PETSc Mat: sigma = 0.9 x the smallest eigenvalue
     (shift and invert, tol 1e-12), proved below lambda_min by the inertia of A - sigma I."""
-    sigma = 0.9 * extreme_eigenvalue(A, largest=False)
-    for _ in range(30):
-        if sigma > 0 and negative_eigenvalues_mat(A, sigma) == 0:
-            return sigma
-        sigma *= 0.5
-    raise NumericalError("could not certify a positive smallest eigenvalue of K_ff: it is singular or nearly so")
+    return _certified_below(0.9 * extreme_eigenvalue(A, largest=False), lambda sigma: negative_eigenvalues_mat(A, sigma))

@@ -190,24 +190,35 @@ def negative_eigenvalues(A: sp.spmatrix, shift: float = 0.0, prefix: str = "iner
     B.sort_indices()
     mat = PETSc.Mat().createAIJ(B.shape, csr=(B.indptr.astype(PETSc.IntType), B.indices.astype(PETSc.IntType),
                                               B.data), comm=PETSc.COMM_SELF)
-    pc = PETSc.PC().create(PETSc.COMM_SELF)
-    with destroying(pc, mat):
+    with destroying(mat):
         mat.assemble()
+        return negative_pivots(mat, prefix)
+
+
+def negative_pivots(mat, prefix: str = "inertia_") -> int:
+    """The negative pivots of the MUMPS LDL^T factorization of the symmetric PETSc Mat `mat`, on
+    its communicator (one rank or several: ICNTL(13) = 1 keeps the root front away from ScaLAPACK,
+    whose pivots MUMPS does not count); options under `prefix`."""
+    from petsc4py import PETSc
+
+    from peri_cg.linalg.petsc import destroying
+
+    pc = PETSc.PC().create(mat.getComm())
+    with destroying(pc):
         pc.setOptionsPrefix(prefix)
         pc.setOperators(mat)
         pc.setType("cholesky")
         pc.setFactorSolverType("mumps")
         pc.setFactorSetUpSolverType()
-        F = pc.getFactorMatrix()
-        F.setOptionsPrefix(prefix)
-        try:
-            pc.setFromOptions()
-            pc.setUp()
-        except PETSc.Error as error:
-            raise SolverError(f"MUMPS LDL^T of a shifted matrix failed: INFOG(1) = {F.getMumpsInfog(1)} "
-                              f"(options prefix -{prefix})") from error
-        if F.getMumpsInfog(1) < 0:
-            raise SolverError(f"MUMPS LDL^T of a shifted matrix failed: INFOG(1) = {F.getMumpsInfog(1)}")
-        negative = int(F.getMumpsInfog(12))
-        F.destroy()
-    return negative
+        with destroying(pc.getFactorMatrix()) as F:  # a new reference to the PC's factor
+            F.setOptionsPrefix(prefix)
+            F.setMumpsIcntl(13, 1)
+            try:
+                pc.setFromOptions()
+                pc.setUp()
+            except PETSc.Error as error:
+                raise SolverError(f"MUMPS LDL^T of a shifted matrix failed: INFOG(1) = {F.getMumpsInfog(1)} "
+                                  f"(options prefix -{prefix})") from error
+            if F.getMumpsInfog(1) < 0:
+                raise SolverError(f"MUMPS LDL^T of a shifted matrix failed: INFOG(1) = {F.getMumpsInfog(1)}")
+            return int(F.getMumpsInfog(12))

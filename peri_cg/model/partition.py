@@ -40,18 +40,13 @@ SLACK = 1e-9  # relative: a node at exactly the reach on a lattice is not lost t
 @dataclasses.dataclass(frozen=True, eq=False)
 class LocalModel:
     """This rank's part of a body: the owned nodes (global first..stop-1, local 0..n_owned-1) and
-    then the ghosts (sorted by global index); `nodes` is the global index of each local node and
-    `bonds` the bonds among them (local numbering), cracks cut."""
+    then the ghosts within the reach it was built with (sorted by global index); `nodes` is the
+    global index of each local node and `bonds` the bonds among them (local numbering), cracks cut."""
 
     body: Body
     nodes: np.ndarray
     n_owned: int
     bonds: Bonds
-    reach: float
-
-    @property
-    def first(self) -> int:
-        return int(self.nodes[0]) if self.n_owned else 0
 
     def global_dofs(self, local_dofs: np.ndarray, dof: int) -> np.ndarray:
         local_dofs = np.asarray(local_dofs, dtype=np.int64)
@@ -105,18 +100,16 @@ def local_model(body: Body, horizon: float, comm, reach: float, cracks: Sequence
     # The global spacing: a local estimate from the volumes could differ (partial-volume weights use it).
     sub = dataclasses.replace(body.subset(nodes), spacing=body.h)
     bonds = find_bonds(sub, horizon, volume_correction)
-    return LocalModel(sub, nodes, stop - first, cut(sub, bonds, cracks), float(reach))
+    return LocalModel(sub, nodes, stop - first, cut(sub, bonds, cracks))
 
 
 def distributed_stiffness(local: LocalModel, n_nodes: int, materials, comm, mixing: str = "harmonic",
-                          mat_type: str = "aij", prefix: str | None = None, K_local: sp.csr_matrix | None = None):
-    """K^0 as a PETSc Mat: each rank assembles the rows of its owned nodes on its local body
-    (`K_local`, if already assembled there, is reused); block size = DOFs per node; the rigid
-    motions (the constant for diffusion) are its near-nullspace."""
+                          mat_type: str = "aij", prefix: str | None = None):
+    """K^0 as a PETSc Mat: each rank assembles the rows of its owned nodes on its local body;
+    block size = DOFs per node; the rigid motions (the constant for diffusion) are its
+    near-nullspace."""
     dof = dofs_per_node(next(iter(resolve(materials, local.body.material).values())), local.body.dim)
-    if K_local is None:
-        K_local = stiffness(local.body, local.bonds, materials, mixing, rows=(0, local.n_owned))
-    rows = sp.csr_matrix(K_local[: local.n_owned * dof])
+    rows = stiffness(local.body, local.bonds, materials, mixing, rows=(0, local.n_owned))
     rows = sp.csr_matrix((rows.data, local.global_dofs(rows.indices, dof), rows.indptr),
                          shape=(rows.shape[0], n_nodes * dof))
     A = petsc.matrix_from_rows(rows, n_nodes * dof, dof, comm, mat_type)

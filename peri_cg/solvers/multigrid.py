@@ -98,17 +98,27 @@ def constrained_interpolation(hierarchy, problem: Problem, fine: int, coarse: in
     """P~ from level `coarse` to level `fine` (see the module docstring): free rows and columns of
     the hierarchy's transfer, the identity between the constrained DOFs of the two levels."""
     transfer = hierarchy.transfer(coarse, fine)
-    P = sp.csr_matrix(transfer.P if hasattr(transfer, "P") else transfer.matrix())
+    P = sp.coo_matrix(transfer.P if hasattr(transfer, "P") else transfer.matrix())
     lf, lc = hierarchy.levels[fine], hierarchy.levels[coarse]
-    fixed_f, fixed_c = problem.constraints(lf)[0], problem.constraints(lc)[0]
-    keep_f, keep_c = np.ones(P.shape[0]), np.ones(P.shape[1])
-    keep_f[fixed_f], keep_c[fixed_c] = 0.0, 0.0
-    dof = lc.dof
-    rows = dof * lf.local(lc.nodes[fixed_c // dof]) + fixed_c % dof
-    identity = sp.csr_matrix((np.ones(len(fixed_c)), (rows, fixed_c)), shape=P.shape)
-    P = sp.csr_matrix(sp.diags(keep_f) @ P @ sp.diags(keep_c) + identity)
-    P.eliminate_zeros()
-    return P
+    rows, cols, data = _free_entries(P.row, P.col, P.data, problem, lf, lc)
+    i_rows, i_cols = _constrained_identity(problem, lf, lc)
+    return sp.csr_matrix((np.concatenate([data, np.ones(len(i_rows))]),
+                          (np.concatenate([rows, i_rows]), np.concatenate([cols, i_cols]))), shape=P.shape)
+
+
+def _free_entries(rows, cols, data, problem: Problem, lf, lc):
+    """The nonzero entries (rows, cols, data) of an interpolation from level lc to level lf whose
+    row and column are free DOFs (D_a P D_b of the module docstring)."""
+    keep_f, keep_c = np.ones(lf.n_dofs, dtype=bool), np.ones(lc.n_dofs, dtype=bool)
+    keep_f[problem.constraints(lf)[0]], keep_c[problem.constraints(lc)[0]] = False, False
+    free = keep_f[rows] & keep_c[cols] & (data != 0)
+    return rows[free], cols[free], data[free]
+
+
+def _constrained_identity(problem: Problem, lf, lc):
+    """(rows, cols) of the identity between the constrained DOFs of level lc and the same DOFs of lf."""
+    fixed_c = problem.constraints(lc)[0]
+    return lc.dof * lf.local(lc.nodes[fixed_c // lc.dof]) + fixed_c % lc.dof, fixed_c
 
 
 def distributed_interpolation(P: sp.csr_matrix, dof: int, comm):
@@ -267,15 +277,11 @@ def distributed_constrained_interpolation(hierarchy, problem: Problem, fine: int
         node = position[rows // dof]
         on_level = node >= 0
         rows, indices, data = dof * node[on_level] + rows[on_level] % dof, indices[on_level], data[on_level]
-    fixed_f, fixed_c = problem.constraints(lf)[0], problem.constraints(lc)[0]
-    keep_f, keep_c = np.ones(lf.n_dofs, dtype=bool), np.ones(lc.n_dofs, dtype=bool)
-    keep_f[fixed_f], keep_c[fixed_c] = False, False
-    free = keep_f[rows] & keep_c[indices] & (data != 0)
-    rows, indices, data = rows[free], indices[free], data[free]
+    rows, indices, data = _free_entries(rows, indices, data, problem, lf, lc)
     if comm.getRank() == 0:  # the identity between constrained DOFs, once
-        rows = np.concatenate([rows, dof * lf.local(lc.nodes[fixed_c // dof]) + fixed_c % dof])
-        indices = np.concatenate([indices, fixed_c])
-        data = np.concatenate([data, np.ones(len(fixed_c))])
+        i_rows, i_cols = _constrained_identity(problem, lf, lc)
+        rows, indices = np.concatenate([rows, i_rows]), np.concatenate([indices, i_cols])
+        data = np.concatenate([data, np.ones(len(i_rows))])
     return pp.matrix_from_triplets(rows, indices, data, (lf.n_dofs, lc.n_dofs), dof, comm)
 
 

@@ -269,7 +269,10 @@ def _system_residual(op, f: np.ndarray, fixed: np.ndarray, system: System, reduc
 
     def residual(x, out) -> None:
         r = np.asarray(f - op.extended_product(system.full(x)), dtype=float)
-        r = scale * r[free] if reduced else np.where(np.isin(np.arange(op.n), fixed), 0.0, r)
+        if reduced:
+            r = scale * r[free]
+        else:
+            r[fixed] = 0.0
         lo, hi = out.getOwnershipRange()
         out.setArray(r[lo:hi])
 

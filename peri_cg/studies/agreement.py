@@ -200,20 +200,23 @@ def command(scene, out, ranks: int = 1, python: str | None = None, oversubscribe
     return cmd
 
 
-def run_scene(scene, out, ranks: int = 1, python: str | None = None, timeout: float | None = None):
-    """Run one scene (``ranks`` > 1: under mpiexec); returns (report dict, wall seconds).
-
-    Raises RuntimeError with the tail of the output when the run fails. The child gets this
-    process's environment without MPI launcher variables (a process that initialized PETSc may carry
-    Open MPI singleton variables that would make the child join its job), plus
-    OMPI_ALLOW_RUN_AS_ROOT(_CONFIRM), which Open MPI needs as root.
-    """
+def child_env() -> dict:
+    """The environment for a child process that may itself run mpiexec: this process's without
+    MPI launcher variables (a process that initialized PETSc may carry Open MPI singleton variables
+    that would make the child join its job), plus OMPI_ALLOW_RUN_AS_ROOT(_CONFIRM), which Open MPI
+    needs as root (CI runs as root)."""
     env = {key: value for key, value in os.environ.items()
            if not key.startswith(("OMPI_", "PMIX_", "PMI_", "ORTE_", "OPAL_", "HYDRA_"))}
     env.update(OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1")
+    return env
+
+
+def run_scene(scene, out, ranks: int = 1, python: str | None = None, timeout: float | None = None):
+    """Run one scene (``ranks`` > 1: under mpiexec) in a `child_env`; returns (report dict, wall
+    seconds). Raises RuntimeError with the tail of the output when the run fails."""
     cmd = command(scene, out, ranks, python)
     start = time.perf_counter()
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(cmd, env=child_env(), capture_output=True, text=True, timeout=timeout)
     seconds = time.perf_counter() - start
     if proc.returncode != 0:
         tail = "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-15:])
