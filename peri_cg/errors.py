@@ -12,7 +12,18 @@
 
 
 class PeriCGError(Exception):
-    """Base of every error peri_cg raises on purpose."""
+    """Base of every error peri_cg raises on purpose. It pickles with its attributes (`field`,
+    ...), whatever its subclass's constructor, so that it can travel between MPI ranks."""
+
+    def __reduce__(self):
+        return _rebuild, (type(self), self.args, self.__dict__)
+
+
+def _rebuild(cls, args, state):
+    error = Exception.__new__(cls)
+    error.args = args
+    error.__dict__.update(state)
+    return error
 
 
 class InputError(PeriCGError, ValueError):

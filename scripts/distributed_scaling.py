@@ -51,9 +51,7 @@ def worker(n: int, out: str):
     from petsc4py import PETSc
 
     import peri_cg as pc
-    from peri_cg.coarsening.distributed import (Discretization, DistributedHierarchy, DistributedLevel,
-                                                localized_level, release_freed_memory, stiffness_level)
-    from peri_cg.coarsening.selection import level_nodes
+    from peri_cg.coarsening.distributed import Discretization, DistributedLocalized, hierarchy_on, release_freed_memory
     from peri_cg.linalg import petsc as pp
     from peri_cg.model import partition
     from peri_cg.solvers.multigrid import krylov_solve, solve_multigrid_distributed
@@ -72,21 +70,21 @@ def worker(n: int, out: str):
     problem = Problem([Displacement("left", left, [0.0, 0.0]), Displacement("right", right, [2e-3, None])],
                       body.volumes, 2, body.points)
     with stage("K0"):
-        K0, local = stiffness_level(disc, comm)
-    ghosts = comm.tompi4py().allgather(len(local.nodes) - local.n_owned)
+        local = disc.local(comm, disc.stencil())
+        ghosts = comm.tompi4py().allgather(len(local.nodes) - local.n_owned)
+        K0 = partition.distributed_stiffness(local, body.n_nodes, disc.materials, comm, disc.mixing)
     with stage("selection"):
         _, labels = partition.components(local, body.n_nodes, comm)
-        sets = level_nodes(body, 2, problem.nodes_to_keep(), labels, 2)
-    del local
-    levels = [DistributedLevel(0, sets[0][0], sets[0][1], K0, None, 2, {})]
+        del local
+        hierarchy = hierarchy_on(disc, K0, labels, comm, 2, problem.nodes_to_keep(),
+                                 DistributedLocalized(disc, radius=1, group=1, certify=False), build=[])
     for m in (1, 2):
         with stage(f"level {m}"):
-            P, K, stats = localized_level(disc, K0, sets[m][0], m, comm, radius=1, group=1, certify=False)
-        levels.append(DistributedLevel(m, sets[m][0], sets[m][1], K, P, 2, stats))
-    with DistributedHierarchy(disc, levels, comm, labels) as hierarchy:
-        level0 = hierarchy.solver_level(0)
-        fixed, values = problem.constraints(level0)
-        system = in_place_system(level0.operator, problem.load(level0), fixed, values, 2, comm, None)
+            hierarchy[m]
+    with hierarchy:
+        finest = hierarchy[0]
+        fixed, values = problem.constraints(finest)
+        system = in_place_system(finest.operator, problem.load(finest), fixed, values, 2, comm, None)
         with pp.destroying(system.A, system.b, system.x), stage("factor L0"):
             with pp.destroying(PETSc.KSP().create(comm)) as ksp:
                 ksp.setOperators(system.A)
@@ -97,9 +95,9 @@ def worker(n: int, out: str):
         with stage("solve MG"):
             mg_solution, mg = solve_multigrid_distributed(hierarchy, problem, comm, levels=[0, 2])
         with stage("solve GAMG"):
-            gamg_solution, gamg = krylov_solve(level0, problem, comm, "gamg_", lambda ksp, A, owned: ksp.getPC().setType("gamg"))
+            gamg_solution, gamg = krylov_solve(finest, problem, comm, "gamg_", lambda ksp, A, owned: ksp.getPC().setType("gamg"))
         agree = float(np.abs(mg_solution.u - gamg_solution.u).max() / np.abs(gamg_solution.u).max())
-        nnz = [int(lv.K.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"]) for lv in levels]
+        nnz = [int(hierarchy[m].operator.mat.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"]) for m in range(3)]
     if comm.getRank() == 0:
         record = {"n": n, "ranks": comm.getSize(), "dofs": 2 * body.n_nodes, "nonzeros": nnz,
                   "ghost_nodes": ghosts, "mg": {k: mg[k] for k in ("iterations", "setup_seconds", "solve_seconds",

@@ -60,32 +60,35 @@ def test_levels_equal_the_serial_localized_levels(PETSc, name):
     serial = _serial(disc, keep, 2, radius, 1)
     with coarsen_distributed(disc, PETSc.COMM_WORLD, 2, keep, radius=radius, group=1, certify=False) as dist:
         for m in range(3):
-            level = dist.levels[m]
+            level = dist[m]
             assert np.array_equal(level.nodes, serial[m].nodes)
             assert np.allclose(level.volumes, serial[m].volumes, rtol=1e-14, atol=0)
-            assert _relative(petsc.gather_matrix(level.K), serial[m].K) <= 1e-12
+            assert _relative(level.K, serial[m].K) <= 1e-12  # level.K: gathered from the distributed Mat
             if m:
-                assert _relative(petsc.gather_matrix(level.P), serial[m].transfer.P) <= 1e-12
+                assert _relative(petsc.gather_matrix(level.transfer.P), serial[m].transfer.P) <= 1e-12
                 # Held across the ranks: each rank has its own rows of P and K^m only.
                 first, stop = petsc.node_range(level.nodes.size, PETSc.COMM_WORLD)
-                assert level.K.getOwnershipRange() == (disc.dof * first, disc.dof * stop)
+                assert level.operator.mat.getOwnershipRange() == (disc.dof * first, disc.dof * stop)
         assert np.array_equal(dist.pieces, serial[0].pieces)
 
 
-def test_error_bounds_are_the_same_on_any_rank_count_and_certify(PETSc):
-    """The distributed certificate on COMM_WORLD equals the one on COMM_SELF to 1e-12, and lies
-    above the true error ||K^m - K*|| / ||K*|| of the exact Schur complement K*."""
+def test_error_bounds_are_the_same_on_any_rank_count_and_route_and_certify(PETSc):
+    """The distributed certificate on COMM_WORLD equals the one on COMM_SELF and the serial
+    (scipy) localized method's to 1e-12, and lies above the true error ||K^m - K*|| / ||K*|| of
+    the exact Schur complement K*."""
     disc, keep = _setup("plate-bb-crack")
     stats = {}
     for name, comm in (("world", PETSc.COMM_WORLD), ("self", PETSc.COMM_SELF)):
         with coarsen_distributed(disc, comm, 1, keep, radius=3, group=1) as dist:
-            stats[name] = dist.levels[1].stats
-            K1 = petsc.gather_matrix(dist.levels[1].K).toarray()
-            nodes = dist.levels[1].nodes
-    for key in ("error_bound", "error_bound_absolute", "transfer_bound", "lambda_min_ff", "lambda_max"):
-        a, b = stats["world"][key], stats["self"][key]
-        assert abs(a - b) <= 1e-12 * abs(b), key
+            stats[name] = dist[1].stats
+            K1 = dist[1].K.toarray()
+            nodes = dist[1].nodes
     exact = _serial(disc, keep, 1, radius=3, group=1)
+    stats["serial"] = exact[1].stats
+    for key in ("error_bound", "error_bound_absolute", "transfer_bound", "lambda_min_ff"):
+        for name in ("self", "serial"):
+            a, b = stats["world"][key], stats[name][key]
+            assert abs(a - b) <= 1e-12 * abs(b), (key, name)
     K0 = exact[0].K.toarray()
     kept = (disc.dof * nodes[:, None] + np.arange(disc.dof)).ravel()
     free = np.setdiff1d(np.arange(K0.shape[0]), kept)
@@ -113,7 +116,7 @@ def test_solutions_and_end_forces_equal_the_serial_ones(PETSc, name):
     serial = _serial(disc, keep_all, 2, radius, 1)
     with coarsen_distributed(disc, PETSc.COMM_WORLD, 2, keep_all, radius=radius, group=1, certify=False) as dist:
         for m in range(3):
-            mine = solve(dist.solver_level(m), problem, PETSc.COMM_WORLD)
+            mine = solve(dist[m], problem, PETSc.COMM_WORLD)
             want = solve(serial[m], problem, PETSc.COMM_SELF)
             scale = np.abs(want.u).max()
             assert np.abs(mine.u - want.u).max() <= 1e-12 * scale
@@ -127,11 +130,12 @@ def test_solutions_and_end_forces_equal_the_serial_ones(PETSc, name):
 def test_no_rank_holds_all_of_the_level_zero_model(PETSc):
     """On several ranks each local model is a part of the body (ghosts included) and K^0's rows
     are split; serially the local model is the body."""
-    from peri_cg.coarsening.distributed import stiffness_level
+    from peri_cg.coarsening.distributed import level0
 
     body = pc.grid((8.0, 2.0), H)
     disc = Discretization(body, 3.015 * H, pc.BondBased(youngs_modulus=1.0))
-    K0, local = stiffness_level(disc, PETSc.COMM_WORLD)
+    local = disc.local(PETSc.COMM_WORLD, disc.stencil())
+    K0, _ = level0(disc, PETSc.COMM_WORLD, local)
     try:
         size = PETSc.COMM_WORLD.getSize()
         assert local.n_owned == np.diff(petsc.node_range(body.n_nodes, PETSc.COMM_WORLD))[0]
@@ -182,3 +186,21 @@ def test_bad_knobs_are_refused_before_any_work(PETSc, knobs):
     with pytest.raises(pc.InputError, match="whole number >= 1") as error:
         coarsen_distributed(disc, PETSc.COMM_WORLD, 1, keep, **{"radius": 2, **knobs}, certify=False)
     assert error.value.field == f"coarsening.{next(iter(knobs))}"
+
+
+def test_an_error_on_one_rank_is_raised_on_every_rank(PETSc):
+    """Local work (a rank's local model, its patch solves) that fails on one rank raises that
+    rank's error, with its field, on every rank: no rank is left waiting in the next collective."""
+    comm = PETSc.COMM_WORLD
+    last = comm.getSize() - 1
+
+    def fails_on_the_last_rank():
+        if comm.getRank() == last:
+            raise pc.InputError(f"rank {last} found a singular patch", field="horizon")
+        return comm.getRank()
+
+    with pytest.raises(pc.InputError, match=f"rank {last} found a singular patch") as error:
+        petsc.on_every_rank(comm, fails_on_the_last_rank)
+    assert error.value.field == "horizon"
+    assert petsc.on_every_rank(comm, comm.getRank) == comm.getRank()
+    comm.barrier()  # every rank got here

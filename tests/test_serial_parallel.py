@@ -5,7 +5,8 @@ scripts/serial_parallel.py).
 Each run is a fresh process (``python -m peri_cg run``), so this test is not marked ``mpi``: it runs
 in the serial suite and launches mpiexec itself (under ``mpiexec -n 2 pytest -m mpi`` it is
 deselected). The scenes are the cheapest: bar_1d, plate_hole_2d and heat_crack_2d on 2 ranks, and
-heat_crack_2d also on 3 (oversubscribed); scripts/serial_parallel.py runs every shipped scene. bar_1d's
+heat_crack_2d also on 3 (oversubscribed), and a coarser plate_distributed_2d on 2 and 3 (the
+distributed route against the serial replicated one); scripts/serial_parallel.py runs every shipped scene. bar_1d's
 level-0 reaction agreed only to 1.2e-12 before the reactions and refinement residuals were formed in
 extended precision (solvers/problem.py), 8e-16 since. About 50 s on 2 cores.
 """
@@ -48,6 +49,38 @@ def test_serial_equals_parallel(serial_reports, tmp_path, name, ranks):
     result = agreement.compare(serial, parallel, 1e-12)
     assert result.compared > 40  # levels, end forces, displacements, invariance numbers
     assert result.passed, result.summary()
+
+
+def test_the_distributed_route_equals_the_replicated_one(tmp_path):
+    """plate_distributed_2d (a coarser copy: 1,250 nodes, radius 2): serially it takes the
+    replicated route, on 2 and 3 ranks the distributed one, which holds only each rank's rows of
+    K^0 (report "parallel"); the reports agree to 1e-12, error bounds included. The explicit
+    route = "distributed" on one rank gives the same report too."""
+    import tomllib
+
+    from peri_cg.files import scene_toml
+
+    data = tomllib.loads((SCENES / "plate_distributed_2d.toml").read_text())
+    data["body"]["spacing"] = 0.04
+    data["coarsening"]["radius"] = 2
+    del data["outputs"]["displacement_figure"]
+    scene = tmp_path / "plate_distributed_2d.toml"
+    scene.write_text(scene_toml.dumps(data))
+    forced = tmp_path / "forced.toml"
+    forced.write_text(scene_toml.dumps({**data, "parallel": {"route": "distributed"}}))
+    serial = agreement.run_scene(scene, tmp_path / "serial", 1, timeout=300)[0]
+    assert serial["parallel"] == {"route": "replicated", "rows_per_rank": None}
+    runs = [(ranks, agreement.run_scene(scene, tmp_path / f"ranks{ranks}", ranks, timeout=300)[0]) for ranks in (2, 3)]
+    forced_report = agreement.run_scene(forced, tmp_path / "forced", 1, timeout=300)[0]
+    runs.append((1, dict(forced_report, scene_sha256=serial["scene_sha256"])))  # its file has one more table
+    for ranks, report in runs:
+        rows = report["parallel"]["rows_per_rank"]
+        assert report["parallel"]["route"] == "distributed" and len(rows) == ranks
+        assert sum(rows) == 2 * report["model"]["nodes"] and (ranks == 1 or max(rows) < sum(rows))
+        assert report["levels"][1]["error_bound"] > 0
+        result = agreement.compare(serial, report, 1e-12)
+        assert result.compared > 40
+        assert result.passed, (ranks, result.summary())
 
 
 def test_compare_scales_and_exclusions():

@@ -225,7 +225,7 @@ def test_the_cache_key_follows_the_method_and_its_options(dummy_method):
 def test_report_md_shows_the_sections_that_have_content():
     from peri_cg.app.report import markdown
 
-    report = {"scene": "tiny", "ranks": 1, "scene_sha256": "0123456789abcdef" * 4,
+    report = {"scene": "tiny", "ranks": 2, "parallel": {"route": "distributed"}, "scene_sha256": "0123456789abcdef" * 4,
               "model": {"nodes": 4, "bonds": 3, "horizon": 0.30000001},
               "levels": [{"level": 0, "nodes": 4, "dofs": 4, "built": True, "nonzeros": 10, "build_seconds": 0.0},
                          {"level": 1, "nodes": 2, "dofs": 2, "built": False, "nonzeros": 0, "build_seconds": 0.0}],
@@ -233,7 +233,7 @@ def test_report_md_shows_the_sections_that_have_content():
               "stages": [{"name": "model", "ran": True, "seconds": 0.25, "reason": ""},
                          {"name": "vtu", "ran": False, "seconds": 0.0, "reason": "not requested"}]}
     assert markdown(report) == "\n".join([
-        "# tiny", "", "4 level-0 nodes, 3 bonds, horizon 0.3, 1 rank(s); scene sha256 `0123456789abcdef`", "",
+        "# tiny", "", "4 level-0 nodes, 3 bonds, horizon 0.3, 2 rank(s), distributed route; scene sha256 `0123456789abcdef`", "",
         "| level | nodes | DOFs | nonzeros | build s | solve s | max rel du vs level 0 | rel dF vs level 0 | "
         "error bound |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
@@ -242,3 +242,67 @@ def test_report_md_shows_the_sections_that_have_content():
         "", "Warnings:", "", "- mind the gap",
         "", "| stage | ran | seconds | reason skipped |", "|---|---|---:|---|",
         "| model | yes | 0.250 |  |", "| vtu | no | 0.000 | not requested |", ""])
+
+
+# --- the route of a run under MPI (plan.route) --------------------------------------------------
+
+def localized_scene(**outputs) -> dict:
+    data = base_scene(**outputs)
+    data["coarsening"] = {"levels": 2, "method": "localized", "radius": 2}
+    return data
+
+
+@pytest.mark.parametrize("change, field", [
+    (lambda d: d["coarsening"].update(method="exact", radius=None), "coarsening.method"),
+    (lambda d: d["coarsening"].update(radius=None, tolerance=1e-6), "coarsening.tolerance"),
+    (lambda d: d["outputs"].update(stability=True), "outputs.stability"),
+    (lambda d: d["outputs"].update(refine={"region": "right"}), "outputs.refine"),
+    (lambda d: d["outputs"].update(hierarchy_file=True), "outputs.hierarchy_file"),
+    (lambda d: d["outputs"].update(micromodulus_figure={"node": [0.4, 0.2]}), "outputs.micromodulus_figure"),
+])
+def test_auto_takes_the_distributed_route_on_several_ranks_unless_the_scene_needs_the_other(change, field):
+    """"auto": distributed on 2 ranks for a localized scene at a fixed radius; each output or
+    option the distributed route lacks keeps the replicated route, with a note naming it; the
+    explicit "distributed" is then refused, naming parallel.route and the blocking field."""
+    from peri_cg.app.plan import make_plan
+    from peri_cg.app.scene import SceneError
+
+    data = localized_scene()
+    assert (make_plan(parsed(data), ranks=2).route, make_plan(parsed(data), ranks=1).route) == ("distributed",
+                                                                                                "replicated")
+    change(data)
+    data["coarsening"] = {k: v for k, v in data["coarsening"].items() if v is not None}
+    plan = make_plan(parsed(data), ranks=2)
+    assert plan.route == "replicated" and field in plan.route_note and "2 ranks" in plan.route_note
+    assert make_plan(parsed(data), ranks=1).route_note == ""
+    data["parallel"] = {"route": "distributed"}
+    with pytest.raises(SceneError, match="parallel.route") as error:
+        make_plan(parsed(data), ranks=2)
+    assert field in str(error.value)
+    data["parallel"] = {"route": "replicated"}
+    assert make_plan(parsed(data), ranks=2).route == "replicated"
+
+
+def test_a_level0_scene_takes_the_distributed_route_with_any_method():
+    from peri_cg.app.plan import make_plan
+
+    data = base_scene()
+    data["coarsening"] = {"levels": 0}
+    data["outputs"] = {"solve_levels": [0]}
+    assert make_plan(parsed(data), ranks=2).route == "distributed"
+
+
+def test_the_distributed_route_in_process_on_one_rank_matches_the_replicated_run(tmp_path):
+    """route = "distributed" on one rank (the same stages, no global bonds): the same levels,
+    forces and bounds as the replicated run, to 1e-12; the report says which route ran."""
+    from peri_cg.studies import agreement
+
+    data = localized_scene(vtu=True)
+    data["crack"] = [{"segment": [[0.4, 0.0], [0.4, 0.12]]}]
+    replicated = run_inprocess(data, tmp_path / "replicated")
+    data["parallel"] = {"route": "distributed"}
+    distributed = run_inprocess(data, tmp_path / "distributed")
+    assert (replicated["parallel"]["route"], distributed["parallel"]["route"]) == ("replicated", "distributed")
+    assert distributed["model"]["bonds"] == replicated["model"]["bonds"] > 0
+    result = agreement.compare(replicated, dict(distributed, scene_sha256=replicated["scene_sha256"]), 1e-12)
+    assert result.compared > 30 and result.passed, result.summary()

@@ -25,7 +25,7 @@ class Model:
 
     scene: Scene
     body: Body
-    bonds: "bonds_mod.Bonds"
+    bonds: "bonds_mod.Bonds | None"  # None on the distributed route: each rank finds its own (model/partition.py)
     materials: dict
     tags: np.ndarray         # material ids of the mesh/text file (all 0 for a grid), before assignment
     mixing: str
@@ -33,6 +33,15 @@ class Model:
     problem: Any             # problem.Problem
     cracks: list
     dof: int
+    horizon: float = 0.0
+    volume_correction: bool = False
+
+    def discretization(self):
+        """What each rank of the distributed route builds its part of the model from."""
+        from peri_cg.coarsening.distributed import Discretization
+
+        return Discretization(self.body, self.horizon, self.materials, self.cracks, self.volume_correction,
+                              self.mixing)
 
 
 def _vector(scene: Scene, field: str, value, length: int) -> np.ndarray:
@@ -275,8 +284,9 @@ def _cracks(scene: Scene, body: Body) -> list:
     return cracks
 
 
-def build(scene: Scene) -> Model:
-    """The library objects of a scene, checked against its geometry."""
+def build(scene: Scene, bonds: bool = True) -> Model:
+    """The library objects of a scene, checked against its geometry; `bonds=False` leaves the
+    bonds out (Model.bonds None: the distributed route finds them rank by rank)."""
     from peri_cg.solvers.problem import Displacement, Force, Problem
 
     body = _body(scene)
@@ -321,12 +331,16 @@ def build(scene: Scene) -> Model:
     delta = float(horizon["delta"]) if "delta" in horizon else float(horizon["factor"]) * body.h
     if not delta > 0:
         raise scene.error("horizon", f"must be positive, got {delta}")
-    try:
-        bonds = bonds_mod.find_bonds(body, delta, bool(horizon.get("volume_correction", False)))
-    except InputError as error:
-        raise scene.error("horizon", str(error)) from None
+    correction = bool(horizon.get("volume_correction", False))
     cracks = _cracks(scene, body)
-    bonds = bonds_mod.cut(body, bonds, cracks)
+    if bonds:
+        try:
+            found = bonds_mod.find_bonds(body, delta, correction)
+        except InputError as error:
+            raise scene.error("horizon", str(error)) from None
+        bonds = bonds_mod.cut(body, found, cracks)
+    else:
+        bonds = None
 
     conditions = []
     for j, table in enumerate(scene.section("boundary")):
@@ -354,4 +368,4 @@ def build(scene: Scene) -> Model:
     except InputError as error:
         raise scene.error("boundary", str(error)) from None
     mixing = scene.section("bonds").get("mixing", "harmonic")
-    return Model(scene, body, bonds, materials, tags, mixing, regions, problem, cracks, dof)
+    return Model(scene, body, bonds, materials, tags, mixing, regions, problem, cracks, dof, delta, correction)

@@ -36,7 +36,7 @@ class Runner:
 
     def __init__(self, scene: Scene, out_dir: str | None = None, comm=None, force_invariance: bool = False):
         self.scene = scene
-        self.plan = make_plan(scene, out_dir, force_invariance)
+        self.plan = make_plan(scene, out_dir, force_invariance, 1 if comm is None else comm.getSize())
         self.context = Context(scene, self.plan, comm)
 
     def run(self) -> dict:

@@ -32,6 +32,8 @@ class Plan:
     stability_warn_only: bool = False
     error_vs_runtime: bool = False
     dynamics: dict | None = None        # the [dynamics] settings (app/stages/dynamics.py read)
+    route: str = "replicated"           # "distributed" or "replicated" (`route` below)
+    route_note: str = ""                # why a run on several ranks takes the replicated route
 
     @property
     def steps(self) -> list:
@@ -42,8 +44,9 @@ class Plan:
         return schedule(self)
 
 
-def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool = False) -> Plan:
-    """Which stages the scene's outputs need (checked against the coarsening levels)."""
+def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool = False, ranks: int = 1) -> Plan:
+    """Which stages the scene's outputs need (checked against the coarsening levels), and the
+    route of a run on `ranks` ranks."""
     outputs = scene.section("outputs")
     coarsening = scene.section("coarsening")
     levels = coarsening.get("levels", 0)
@@ -94,8 +97,54 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
     component = None
     if displacement is not None:
         component = displacement.get("component", 0)
-    return Plan(levels, solve, sorted(operators), invariance, float(outputs.get("tolerance", 1e-10)), refine,
+    plan = Plan(levels, solve, sorted(operators), invariance, float(outputs.get("tolerance", 1e-10)), refine,
                 figure["node"] if figure else None, component, bool(outputs.get("vtu", False)),
                 bool(outputs.get("hierarchy_file", False)),
                 out_dir or outputs.get("dir", os.path.join("out", scene.name)), stability, warn_only,
                 bool(outputs.get("error_vs_runtime", False)) and dynamics is None, dynamics)
+    plan.route, plan.route_note = route(scene, plan, ranks)
+    return plan
+
+
+def route(scene: Scene, plan: Plan, ranks: int) -> tuple[str, str]:
+    """(route, note) of a run on `ranks` ranks, from ``[parallel] route`` ("auto" by default):
+
+    * "distributed": every rank builds only its part of the model (owned nodes and ghosts), the
+      rows of K^0 it owns and its share of every level (coarsening/distributed.py); no rank holds
+      all of K^0, of P or of K^m.
+    * "replicated": every rank builds the whole model and K^0, and every level on COMM_SELF (the
+      level-0 and coarse solves and the spectra are distributed).
+    * "auto": "distributed" on several ranks when the scene needs nothing it lacks (`blockers`),
+      else "replicated", with a note of why.
+    """
+    asked = scene.section("parallel").get("route", "auto")
+    blocking = blockers(scene, plan)
+    if asked == "distributed" and blocking:
+        raise scene.error("parallel.route", f"'distributed' cannot run this scene: {blocking[0]}; drop that "
+                                            f"output or set route = 'replicated' (or 'auto')")
+    if asked == "distributed" or (asked == "auto" and ranks > 1 and not blocking):
+        return "distributed", ""
+    if asked == "auto" and ranks > 1:
+        return "replicated", (f"replicated route on {ranks} ranks (every rank assembles all of K^0): {blocking[0]}; "
+                              f"see docs/scaling.md for what the distributed route runs")
+    return "replicated", ""
+
+
+def blockers(scene: Scene, plan: Plan) -> list[str]:
+    """What of a scene the distributed route does not run (each with its field), in scene order."""
+    coarsening = scene.section("coarsening")
+    method = coarsening.get("method", "exact")
+    out = []
+    if plan.levels > 0 and method != "localized":
+        out.append(f"coarsening.method = {method!r} builds every level on each rank (the distributed route coarsens "
+                   f"with method 'localized' at a fixed radius)")
+    if plan.levels > 0 and method == "localized" and "tolerance" in coarsening:
+        out.append("coarsening.tolerance: the radius search runs on the replicated route only (give "
+                   "coarsening.radius instead)")
+    for field, wanted in (("outputs.stability", plan.stability), ("outputs.micromodulus_figure",
+                          plan.micromodulus_node is not None), ("outputs.refine", plan.refine is not None),
+                          ("outputs.error_vs_runtime", plan.error_vs_runtime), ("outputs.hierarchy_file",
+                          plan.hierarchy_file), ("[dynamics]", plan.dynamics is not None)):
+        if wanted:
+            out.append(f"{field} runs on the replicated route only")
+    return out

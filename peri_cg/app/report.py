@@ -17,8 +17,9 @@ def collect(context) -> dict:
         "scene": scene.name, "source": scene.source, "scene_sha256": scene.digest,
         "versions": environment(), "ranks": context.comm.getSize(),
         "petsc_options": PETSc.Options().getAll(),
-        "model": {"nodes": model.body.n_nodes, "bonds": model.bonds.n_bonds, "dof": model.dof,
-                  "horizon": model.bonds.horizon, "dimension": model.body.dim},
+        "model": {"nodes": model.body.n_nodes, "bonds": context.n_bonds, "dof": model.dof,
+                  "horizon": model.horizon, "dimension": model.body.dim},
+        "parallel": {"route": context.plan.route, "rows_per_rank": rows_per_rank(context)},
         "stages": [dataclasses.asdict(s) for s in context.records],
         "estimates": context.estimates,
         "levels": levels,
@@ -32,6 +33,14 @@ def collect(context) -> dict:
         "notes": list(context.notes),
         "files": sorted(set(context.files) | {"report.json", "report.md"}),
     }
+
+
+def rows_per_rank(context) -> list[int] | None:
+    """The rows of K^0 each rank holds on the distributed route (None on the replicated one: all)."""
+    if context.plan.route != "distributed":
+        return None
+    first, stop = context.hierarchy.levels[0].operator.mat.getOwnershipRange()
+    return context.comm.tompi4py().allgather(stop - first)
 
 
 def level_record(context, lev) -> dict:
@@ -76,7 +85,8 @@ def heading(report: dict) -> list[str]:
     model = report["model"]
     return [f"# {report['scene']}", "",
             f"{model['nodes']} level-0 nodes, {model['bonds']} bonds, horizon {model['horizon']:.6g}, "
-            f"{report['ranks']} rank(s); scene sha256 `{report['scene_sha256'][:16]}`"]
+            f"{report['ranks']} rank(s), {(report.get('parallel') or {}).get('route', 'replicated')} route; scene sha256 "
+            f"`{report['scene_sha256'][:16]}`"]
 
 
 def levels_table(report: dict) -> list[str]:

@@ -58,14 +58,16 @@ def check_body(n_nodes: float, dim: int, horizon_over_spacing: float, field: str
                             field=field)
 
 
-def estimates(plan, model, sizes: list[int], method) -> list[dict]:
-    """[{stage, bytes, seconds}] of the model, assemble, coarsen (per built level) and solve stages."""
+def estimates(plan, model, sizes: list[int], method, n_bonds: int | None = None) -> list[dict]:
+    """[{stage, bytes, seconds}] of the model, assemble, coarsen (per built level) and solve stages
+    (all ranks together: on one machine they share its memory); `n_bonds` default: the model's."""
     dof, dim = model.dof, model.body.dim
+    n_bonds = model.bonds.n_bonds if n_bonds is None else n_bonds
     n0 = model.body.n_nodes * dof
-    nonzeros0 = (model.body.n_nodes + 2 * model.bonds.n_bonds) * dof * dof
-    rows = [{"stage": "model", "bytes": body_bytes(model.body.n_nodes, dim, 0) + BOND_BYTES * model.bonds.n_bonds,
-             "flops": 50.0 * model.bonds.n_bonds},
-            {"stage": "assemble", "bytes": 2 * 12.0 * nonzeros0, "flops": 100.0 * model.bonds.n_bonds * dof * dof}]
+    nonzeros0 = (model.body.n_nodes + 2 * n_bonds) * dof * dof
+    rows = [{"stage": "model", "bytes": body_bytes(model.body.n_nodes, dim, 0) + BOND_BYTES * n_bonds,
+             "flops": 50.0 * n_bonds},
+            {"stage": "assemble", "bytes": 2 * 12.0 * nonzeros0, "flops": 100.0 * n_bonds * dof * dof}]
     for m in plan.operator_levels:
         if m > 0:
             e = method.estimate(n0, nonzeros0, sizes[m] * dof, dim)

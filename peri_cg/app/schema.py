@@ -69,6 +69,8 @@ SCHEMA: dict[str, Any] = {
                  "refine": (dict, False, {"region": ((str, dict), True, None), "level": (int, False, None)}),
                  "vtu": (bool, False, None), "hierarchy_file": (bool, False, None),
                  "stability": ((bool, dict), False, None), "error_vs_runtime": (bool, False, None)}, False),
+    # Which route a run under MPI takes (app/plan.py `route`; docs/scenes.md).
+    "parallel": ({"route": (str, False, ("auto", "distributed", "replicated"))}, False),
     # Dynamics on level 0 and coarse models of it (app/stages/dynamics.py checks the values; docs/scenes.md).
     "dynamics": ({"integrator": (str, True, tuple(INTEGRATORS)), "dt": (NUM, False, None),
                   "dt_fraction": (NUM, False, None), "steps": (int, False, None), "end_time": (NUM, False, None),

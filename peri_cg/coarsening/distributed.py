@@ -22,8 +22,8 @@ the inertia of a distributed MUMPS LDL^T, lambda_max(K^m) by Krylov-Schur (both 
 bound is the same on any rank count).
 
 On any rank count the levels equal the serial localized levels at the same radius and group to
-round-off (tests/test_distributed_levels.py, 1 to 3 ranks); the bound differs from the serial one
-only through lambda_min's estimate (the serial method's LOBPCG stops at 1e-4).
+round-off (tests/test_distributed_levels.py, 1 to 3 ranks), and so is the bound: both routes
+compute it with the same routines (linalg/bounds.py).
 """
 from __future__ import annotations
 
@@ -34,6 +34,8 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from peri_cg.coarsening.base import LevelBuild
+from peri_cg.coarsening.hierarchy import Hierarchy, Level
 from peri_cg.coarsening.interpolation import first_guess
 from peri_cg.coarsening.localized import DEFAULT_RADIUS, Builder, Localized, certificate
 from peri_cg.coarsening.selection import level_nodes
@@ -67,29 +69,12 @@ class Discretization:
         return next(iter(resolve(self.materials, self.body.material).values()))
 
     def local(self, comm, reach: float) -> partition.LocalModel:
-        return partition.local_model(self.body, self.horizon, comm, reach, self.cracks, self.volume_correction)
+        """This rank's local model (partition.local_model); an error on any rank is raised on all."""
+        return petsc.on_every_rank(comm, lambda: partition.local_model(self.body, self.horizon, comm, reach,
+                                                                        self.cracks, self.volume_correction))
 
     def stencil(self) -> float:
         return partition.stencil_reach(self.materials, self.body, self.horizon, self.volume_correction)
-
-
-@dataclasses.dataclass(eq=False)
-class DistributedLevel:
-    """Level m of a distributed hierarchy: node set (level-0 indices, replicated), volumes,
-    K^m and P = P^{0<-m} (PETSc Mats across the ranks; None on level 0 for P) and its stats."""
-
-    index: int
-    nodes: np.ndarray
-    volumes: np.ndarray
-    K: object
-    P: object
-    dof: int
-    stats: dict
-
-    def destroy(self):
-        for mat in (self.K, self.P):
-            if mat is not None:
-                mat.destroy()
 
 
 def patch_reach(disc: Discretization, m: int, radius: int, group: int) -> float:
@@ -121,14 +106,6 @@ def owned_terms(parts: StiffnessParts, body: Body, cell: float, group: int, comm
     return np.flatnonzero(owner[inverse.ravel()] == comm.getRank())
 
 
-def stiffness_level(disc: Discretization, comm, reach: float | None = None):
-    """(K^0 as a distributed PETSc Mat, the local model it came from)."""
-    local = disc.local(comm, reach or disc.stencil())
-    A = partition.distributed_stiffness(local, disc.body.n_nodes, disc.materials, comm, disc.mixing)
-    release_freed_memory()
-    return A, local
-
-
 def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, radius: int = DEFAULT_RADIUS,
                     group: int | None = None, certify: bool = True) -> tuple[object, object, dict]:
     """(P^{0<-m}, K^m = P^T K^0 P, stats) for the level-m nodes `nodes`, built across the ranks of
@@ -140,25 +117,30 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
     body, dof = disc.body, disc.dof
     group = group or max(1, radius // 2)
     local = disc.local(comm, patch_reach(disc, m, radius, group))
-    K_local = stiffness(local.body, local.bonds, disc.materials, disc.mixing)
-    parts = stiffness_parts(local.body, local.bonds, disc.materials, disc.mixing)
-    mine = owned_terms(parts, body, body.h * 2**m, group, comm)
-    parts = StiffnessParts(parts.H[mine], parts.s[mine], parts.centres[mine])
-    coarse_of = np.full(body.n_nodes, -1, dtype=np.int64)
-    coarse_of[nodes] = np.arange(len(nodes))
-    kept_nodes = np.flatnonzero(coarse_of[local.nodes] >= 0)
-    kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
-    kept_columns = (dof * coarse_of[local.nodes[kept_nodes]][:, None] + np.arange(dof)).ravel()
-    P0 = first_guess(body.points[nodes], local.body.points, kept, kept_columns, dof)
-    builder = Builder(K_local, local.body.points, kept, P0, parts, body.h * 2**m, body.points.min(axis=0), m, dof)
-    Q = builder.correction(radius, group)
+
+    def correctors():  # this rank's groups, on its local model: no communication
+        K_local = stiffness(local.body, local.bonds, disc.materials, disc.mixing)
+        parts = stiffness_parts(local.body, local.bonds, disc.materials, disc.mixing)
+        mine = owned_terms(parts, body, body.h * 2**m, group, comm)
+        parts = StiffnessParts(parts.H[mine], parts.s[mine], parts.centres[mine])
+        coarse_of = np.full(body.n_nodes, -1, dtype=np.int64)
+        coarse_of[nodes] = np.arange(len(nodes))
+        kept_nodes = np.flatnonzero(coarse_of[local.nodes] >= 0)
+        kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
+        kept_columns = (dof * coarse_of[local.nodes[kept_nodes]][:, None] + np.arange(dof)).ravel()
+        P0 = first_guess(body.points[nodes], local.body.points, kept, kept_columns, dof)
+        builder = Builder(K_local, local.body.points, kept, P0, parts, body.h * 2**m, body.points.min(axis=0), m, dof)
+        return P0, builder.correction(radius, group)
+
+    # A singular patch on one rank is an error on every rank (no rank waits in the exchange below).
+    P0, Q = petsc.on_every_rank(comm, correctors)
     # The owned rows of P (local rows 0..n_owned-1 are the global rows first..stop-1) stay here;
     # only the correctors' rows at ghost nodes travel to their owners.
     owned = local.n_owned * dof
     ghost = Q[owned:].tocoo()
     P = petsc.matrix_from_triplets(local.global_dofs(ghost.row + owned, dof), ghost.col, ghost.data,
                                    (body.n_nodes * dof, len(nodes) * dof), dof, comm, owned=P0[:owned] + Q[:owned])
-    del K_local, builder, Q, P0, ghost
+    del Q, P0, ghost
     K = _symmetric_copy(K0.PtAP(P))
     release_freed_memory()
     stats = {"radius": radius, "group": group, "patch_seconds": time.perf_counter() - t0,
@@ -218,72 +200,148 @@ def level_bound(K0, P, K, nodes: np.ndarray, dof: int, comm) -> dict:
     return dict(certificate(norm_R, lam_min, top), lambda_max=top)
 
 
-class DistributedHierarchy:
-    """Levels 0..M of a body, every operator and transfer a PETSc Mat across the ranks of `comm`.
+class DistributedTransfer:
+    """P = P^{0<-m} of a distributed level (an MPIAIJ across the ranks): the Transfer protocol of
+    coarsening/base.py, with whole vectors in and out on every rank."""
 
-    Built by `coarsen_distributed`; `levels[m]` is a DistributedLevel; `solver_level(m)` gives
-    a solvers.problem Level on the same Mat (direct MUMPS solves distributed); `prolong(u, m)`
-    refines a level-m displacement to level 0 with P. Destroy with `close()` (or `with`)."""
+    def __init__(self, P, fine: int, coarse: int):
+        self.P, self.fine, self.coarse = P, fine, coarse
 
-    def __init__(self, disc: Discretization, levels: list[DistributedLevel], comm, pieces: np.ndarray):
-        self.disc, self.levels, self.comm, self.pieces = disc, levels, comm, pieces
+    def prolong(self, u_coarse: np.ndarray) -> np.ndarray:
+        return self._apply(self.P.mult, self.P.createVecs(), u_coarse)
 
-    def __len__(self) -> int:
-        return len(self.levels)
+    def restrict(self, f_fine: np.ndarray) -> np.ndarray:
+        left, right = self.P.createVecs()
+        return self._apply(self.P.multTranspose, (left, right), f_fine)
 
-    def __enter__(self):
-        return self
+    @staticmethod
+    def _apply(product, vectors, x):
+        with petsc.destroying(*vectors) as (source, target):
+            lo, hi = source.getOwnershipRange()
+            source.setArray(np.asarray(x, dtype=float).ravel()[lo:hi])
+            product(source, target)
+            return petsc.gather_vector(target)
 
-    def __exit__(self, *exc):
-        self.close()
+    def rows(self, fine_dofs: np.ndarray) -> np.ndarray:
+        """Rows `fine_dofs` of P, dense, on every rank (gathered: small regions)."""
+        return petsc.gather_matrix(self.P)[np.asarray(fine_dofs)].toarray()
 
-    def close(self):
-        for level in self.levels:
-            level.destroy()
+    def matrix(self) -> np.ndarray:
+        return petsc.gather_matrix(self.P).toarray()
 
-    def solver_level(self, m: int):
-        """The level as a coarsening.hierarchy.Level whose operator is the distributed K^m."""
-        from peri_cg.coarsening.hierarchy import Level
+    def galerkin(self, A):
         from peri_cg.linalg.operator import PetscOperator
 
-        level = self.levels[m]
-        return Level(m, level.nodes, level.volumes, PetscOperator(level.K), level.dof,
-                     pieces=self.pieces[level.nodes], stats=level.stats)
+        if not isinstance(A, PetscOperator):
+            raise InputError("a distributed transfer forms P^T A P of a distributed operator (PetscOperator) only")
+        return PetscOperator(_symmetric_copy(A.mat.PtAP(self.P)))
+
+    def destroy(self):
+        self.P.destroy()
+
+
+class DistributedLocalized(Localized):
+    """The localized method (route "direct", fixed radius) on a distributed K^0: each level is
+    `localized_level` across the hierarchy's communicator, its operator a PetscOperator and its
+    transfer a DistributedTransfer. `describe` is the serial method's: it is the same level."""
+
+    def __init__(self, disc: Discretization, radius: int | None = None, group: int | None = None, certify: bool = True):
+        super().__init__(radius=radius, group=group)
+        self.disc, self.certify = disc, certify
+        self._built: list = []
+
+    def build(self, hierarchy, m: int) -> LevelBuild:
+        from peri_cg.linalg.operator import PetscOperator
+
+        K0 = hierarchy.levels[0].operator.mat
+        P, K, stats = localized_level(self.disc, K0, hierarchy.levels[m].nodes, m, hierarchy.comm,
+                                      self.radius or DEFAULT_RADIUS, self.group, self.certify)
+        self._built += [P, K]
+        return LevelBuild(PetscOperator(K), DistributedTransfer(P, 0, m), stats)
+
+    def transfer(self, hierarchy, fine: int, coarse: int) -> DistributedTransfer:
+        if fine != 0:
+            raise InputError("a distributed level refines to level 0 only; use to=0")
+        return hierarchy[coarse].transfer
+
+    def release(self):
+        for mat in self._built:
+            mat.destroy()
+        self._built = []
+
+
+class DistributedHierarchy(Hierarchy):
+    """Levels 0..M of a body, every operator K^m and transfer P^{0<-m} a PETSc Mat across the
+    ranks of `comm` (a coarsening.hierarchy.Hierarchy whose method is DistributedLocalized):
+    ``hierarchy[m]`` builds level m on first use and is a Level for solvers.problem.solve (direct
+    MUMPS solves, distributed) and for the pipeline's stages; `prolong(u, m)` refines a level-m displacement to level 0 with P.
+    Destroy its Mats with `close()` (or `with`)."""
+
+    def close(self):
+        super().close()
+        mat = self.levels[0].operator.mat if self.levels[0].operator is not None else None
+        if mat is not None:
+            mat.destroy()
+
+    @property
+    def pieces(self) -> np.ndarray:
+        """The piece (connected component of K^0's graph) of every level-0 node."""
+        return self.levels[0].pieces
 
     def prolong(self, u: np.ndarray, m: int) -> np.ndarray:
         """P^{0<-m} u on every rank (u: the whole level-m vector)."""
         if m == 0:
             return np.asarray(u, dtype=float).ravel().copy()
-        P = self.levels[m].P
-        with petsc.destroying(*P.createVecs()) as (right, left):
-            lo, hi = right.getOwnershipRange()
-            right.setArray(np.asarray(u, dtype=float).ravel()[lo:hi])
-            P.mult(right, left)
-            return petsc.gather_vector(left)
+        return self.transfer(m, 0).prolong(u)
+
+
+def level0(disc: Discretization, comm, local: partition.LocalModel | None = None):
+    """(K^0 as a distributed Mat, the piece of every node): the assembly of `local` (default: the
+    local model at the stencil's reach), and the pieces from its bond graph."""
+    local = local or disc.local(comm, disc.stencil())
+    K0 = partition.distributed_stiffness(local, disc.body.n_nodes, disc.materials, comm, disc.mixing)
+    try:
+        _, labels = partition.components(local, disc.body.n_nodes, comm)
+    except BaseException:
+        K0.destroy()
+        raise
+    release_freed_memory()
+    return K0, labels
+
+
+def hierarchy_on(disc: Discretization, K0, labels: np.ndarray, comm, levels: int, keep=(),
+                 method: DistributedLocalized | None = None, floating: str = "keep", build=None,
+                 mass: np.ndarray | None = None) -> DistributedHierarchy:
+    """The distributed hierarchy over an assembled K^0 (`level0`): node sets and volumes of every
+    level (replicated, from the coordinates and `labels`), operators built for the levels in
+    `build` (default: all) and for any other when first used. The hierarchy owns K0 from here."""
+    from peri_cg.linalg.operator import PetscOperator
+
+    if not isinstance(levels, (int, np.integer)) or levels < 0:
+        raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
+    records = [Level(0, np.arange(disc.body.n_nodes), disc.body.volumes.copy(), PetscOperator(K0), disc.dof,
+                     pieces=labels)]
+    for m, (nodes, volumes) in enumerate(level_nodes(disc.body, levels, keep, labels, disc.dof, floating)[1:],
+                                         start=1):
+        records.append(Level(m, nodes, volumes, None, disc.dof, pieces=labels[nodes]))
+    hierarchy = DistributedHierarchy(disc.body, records, method or DistributedLocalized(disc), comm, mass)
+    try:
+        for m in (range(1, levels + 1) if build is None else build):
+            hierarchy[m]
+    except BaseException:
+        hierarchy.close()
+        raise
+    return hierarchy
 
 
 def coarsen_distributed(disc: Discretization, comm, levels: int, keep: Sequence[int] | np.ndarray = (),
                         radius: int = DEFAULT_RADIUS, group: int | None = None, floating: str = "keep",
-                        certify: bool = True) -> DistributedHierarchy:
+                        certify: bool = True, build=None, mass: np.ndarray | None = None) -> DistributedHierarchy:
     """A distributed localized hierarchy of `levels` coarse levels (route "direct": every level
-    from level 0, as the serial localized method), at a fixed `radius` and `group`."""
+    from level 0, as the serial localized method), at a fixed `radius` and `group`; operators
+    built for the levels in `build` (default: all)."""
     if not isinstance(levels, (int, np.integer)) or levels < 0:
         raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
-    Localized(radius=radius, group=group)  # the knobs checked before K^0 is assembled
-    K0, local = stiffness_level(disc, comm)
-    out = []
-    try:
-        out.append(DistributedLevel(0, np.arange(disc.body.n_nodes), disc.body.volumes.copy(), K0, None, disc.dof, {}))
-        _, labels = partition.components(local, disc.body.n_nodes, comm)
-        del local
-        for m, (nodes, volumes) in enumerate(level_nodes(disc.body, levels, keep, labels, disc.dof, floating)[1:],
-                                             start=1):
-            t0 = time.perf_counter()
-            P, K, stats = localized_level(disc, K0, nodes, m, comm, radius, group, certify)
-            stats["seconds"] = time.perf_counter() - t0
-            out.append(DistributedLevel(m, nodes, volumes, K, P, disc.dof, stats))
-    except BaseException:
-        for level in out:
-            level.destroy()
-        raise
-    return DistributedHierarchy(disc, out, comm, labels)
+    method = DistributedLocalized(disc, radius, group, certify)  # the knobs checked before K^0 is assembled
+    K0, labels = level0(disc, comm)
+    return hierarchy_on(disc, K0, labels, comm, levels, keep, method, floating, build, mass)

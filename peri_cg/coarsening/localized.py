@@ -25,10 +25,11 @@ R = K_ff X + K_fc = (K P)_f, D = K_ff^-1 R and
     ||K^m - K*|| / ||K*|| <= b / (lambda_max(K^m) - b)         (K* >= K^m - b I)
 
 `error_bound` is that relative bound (plus ROUNDOFF, the round-off of forming P^T K P), each part
-on the safe side: ||R||_2 <= sqrt(||R||_1 ||R||_inf) (and <= ||R||_F); a Lanczos
+on the safe side: ||R||_2 <= sqrt(||R||_1 ||R||_inf) (and <= ||R||_F); a Krylov-Schur
 Ritz value of K^m, which lies below lambda_max(K^m); and lambda_min(K_ff) >= sigma, proved
 by the inertia of K_ff - sigma I (no negative pivot in one MUMPS LDL^T factorization, sigma from a
-LOBPCG estimate).
+shift-and-invert estimate). Both eigenvalues come from the routines (linalg/bounds.py) that the
+distributed levels use, so the bound is the same on either route and any rank count.
 `transfer_bound` = ||R||_2 / lambda_min(K_ff) bounds ||D||_2 (the error of refined displacements
 per unit coarse displacement).
 
@@ -50,7 +51,7 @@ from threadpoolctl import threadpool_limits
 from peri_cg.coarsening.base import Coarsener, LevelBuild
 from peri_cg.coarsening.interpolation import first_guess
 from peri_cg.errors import InputError
-from peri_cg.linalg.bounds import certified_lambda_min, norm_upper
+from peri_cg.linalg.bounds import certified_lambda_min, largest_eigenvalue, norm_upper
 from peri_cg.linalg.operator import LevelOperator, SparseOperator, as_operator
 
 log = logging.getLogger(__name__)
@@ -284,8 +285,7 @@ class Builder:
         lam_min = self.lambda_min()
         K = sp.csr_matrix(P.T @ KP)
         self.coarse = sp.csr_matrix(0.5 * (K + K.T))
-        # A Lanczos Ritz value lies below lambda_max(K^m).
-        top = float(spla.eigsh(K, k=1, which="LA", tol=1e-6, return_eigenvectors=False)[0])
+        top = largest_eigenvalue(K)  # a Ritz value (Krylov-Schur): it lies below lambda_max(K^m)
         return certificate(norm_R, lam_min, top)
 
 

@@ -3,14 +3,14 @@
 * `norm_upper(R)`: an upper bound of ||R||_2 in O(nnz(R));
 * `certified_lambda_min(A)`: a lower bound of lambda_min of an SPD sparse A, proved by Sylvester's
   law of inertia (one MUMPS LDL^T factorization of A - sigma I with no negative pivot).
+
+scipy matrices go through the same PETSc/SLEPc routines as distributed ones (on one process),
+so that a certificate does not depend on the route or the rank count that computed it.
 """
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from peri_cg.errors import NumericalError
 
@@ -27,21 +27,24 @@ def norm_upper(R: sp.spmatrix) -> float:
 
 
 def certified_lambda_min(A: sp.spmatrix) -> float:
-    """A lower bound of lambda_min of SPD A: an estimate (LOBPCG, Jacobi-preconditioned), then the
-    inertia of A - sigma I (one MUMPS LDL^T) proves sigma <= lambda_min; sigma is lowered until it does."""
-    from peri_cg.linalg.mumps import negative_eigenvalues
+    """A lower bound of lambda_min of SPD scipy A: `certified_lambda_min_mat` on one process, so
+    that a level's certificate is the same number whichever route (scipy or distributed) built it."""
+    from petsc4py import PETSc
 
-    n = A.shape[0]
-    if n <= 200:
-        return float(np.linalg.eigvalsh(A.toarray())[0]) * (1 - 1e-12)
-    rng = np.random.default_rng(0)
-    X = rng.standard_normal((n, 1))
-    d = np.asarray(A.diagonal())
-    M = spla.LinearOperator((n, n), matvec=lambda x: x / d[:, None] if x.ndim == 2 else x / d, dtype=float)
-    with warnings.catch_warnings():  # an unconverged estimate is fine: the inertia check certifies sigma
-        warnings.simplefilter("ignore", UserWarning)
-        values, _ = spla.lobpcg(A, X, M=M, largest=False, tol=1e-4, maxiter=200)
-    return _certified_below(0.9 * float(values[0]), lambda sigma: negative_eigenvalues(A, sigma))
+    from peri_cg.linalg.petsc import destroying, matrix_from_rows
+
+    with destroying(matrix_from_rows(sp.csr_matrix(A), A.shape[0], 1, PETSc.COMM_SELF)) as mat:
+        return certified_lambda_min_mat(mat)
+
+
+def largest_eigenvalue(A: sp.spmatrix) -> float:
+    """lambda_max of symmetric scipy A: `extreme_eigenvalue` (Krylov-Schur, tol 1e-12) on one process."""
+    from petsc4py import PETSc
+
+    from peri_cg.linalg.petsc import destroying, matrix_from_rows
+
+    with destroying(matrix_from_rows(sp.csr_matrix(A), A.shape[0], 1, PETSc.COMM_SELF)) as mat:
+        return extreme_eigenvalue(mat, largest=True)
 
 
 def _certified_below(sigma: float, count_below) -> float:
@@ -118,6 +121,15 @@ def negative_eigenvalues_mat(A, shift: float) -> int:
 
 
 def certified_lambda_min_mat(A) -> float:
-    """`certified_lambda_min` of a distributed SPD PETSc Mat: sigma = 0.9 x the smallest eigenvalue
-    (shift and invert, tol 1e-12), proved below lambda_min by the inertia of A - sigma I."""
+    """A lower bound of lambda_min of a distributed SPD PETSc Mat: sigma = 0.9 x the smallest
+    eigenvalue (shift and invert, tol 1e-12), proved below lambda_min by the inertia of A - sigma I
+    (Sylvester; one distributed MUMPS LDL^T), halved until it is. Up to SMALL rows: the dense
+    eigenvalues (LAPACK, gathered) less 1e-12 relative."""
+    from peri_cg.linalg.petsc import gather_matrix
+
+    if A.getSize()[0] <= SMALL:
+        return float(np.linalg.eigvalsh(gather_matrix(A).toarray())[0]) * (1 - 1e-12)
     return _certified_below(0.9 * extreme_eigenvalue(A, largest=False), lambda sigma: negative_eigenvalues_mat(A, sigma))
+
+
+SMALL = 200  # matrices up to this order get their lambda_min from dense eigenvalues

@@ -34,6 +34,33 @@ def destroying(*objects):
                 obj.destroy()
 
 
+def on_every_rank(comm, action):
+    """`action()` on every rank of `comm` for work that is local to each rank (a rank's part of
+    the model, its patch solves): if it fails on any rank, the error of the lowest such rank is
+    raised on every rank, so that none is left waiting in the next collective call. Collective."""
+    try:
+        outcome = ("ok", action())
+    except Exception as error:  # noqa: BLE001 - re-raised on every rank below
+        outcome = ("error", error)
+    mine = None if outcome[0] == "ok" else outcome[1]
+    errors = [mine] if comm.getSize() == 1 else comm.tompi4py().allgather(mine and _portable(mine))
+    failed = [rank for rank, error in enumerate(errors) if error is not None]
+    if failed:
+        raise mine if failed[0] == comm.getRank() else errors[failed[0]]
+    return outcome[1]
+
+
+def _portable(error: Exception) -> Exception:
+    """The error itself if it survives pickling (to travel between ranks), else a RuntimeError with its text."""
+    import pickle
+
+    try:
+        pickle.loads(pickle.dumps(error))
+        return error
+    except Exception:  # noqa: BLE001
+        return RuntimeError(f"{type(error).__name__}: {error}")
+
+
 @contextlib.contextmanager
 def options_inherited(shared: str, specific: str):
     """Options given under the `shared` prefix (``-solve_ksp_type cg``) also apply under `specific`

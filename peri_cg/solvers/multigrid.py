@@ -265,9 +265,9 @@ def distributed_constrained_interpolation(hierarchy, problem: Problem, fine: int
     from each rank's rows of P^{0<-coarse} without gathering them: the rows at the nodes of level
     `fine`, restricted to the free DOFs, plus the identity between the constrained DOFs; laid out
     by the node ranges of the two levels."""
-    lf, lc = hierarchy.solver_level(fine), hierarchy.solver_level(coarse)
+    lf, lc = hierarchy[fine], hierarchy[coarse]
     dof = lc.dof
-    P = hierarchy.levels[coarse].P
+    P = hierarchy[coarse].transfer.P
     first, _ = P.getOwnershipRange()
     indptr, indices, data = P.getValuesCSR()
     rows = first + np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
@@ -309,9 +309,9 @@ def solve_multigrid_distributed(hierarchy, problem: Problem, comm, prefix: str =
                                                                coarse_to_fine[l - 1], comm))
             pc.setMGInterpolation(l, owned[-1])
         if two_level:
-            coarse = hierarchy.solver_level(chosen[-1])
+            coarse = hierarchy[chosen[-1]]
             fixed = problem.constraints(coarse)[0]
-            Am = hierarchy.levels[chosen[-1]].K.duplicate(copy=True)
+            Am = hierarchy[chosen[-1]].operator.mat.duplicate(copy=True)
             owned.append(Am)
             lo, hi = Am.getOwnershipRange()
             Am.zeroRowsColumns(fixed[(fixed >= lo) & (fixed < hi)].astype(PETSc.IntType), diag=1.0)
@@ -321,6 +321,6 @@ def solve_multigrid_distributed(hierarchy, problem: Problem, comm, prefix: str =
     defaults = {"pc_type": "mg", **MG_DEFAULTS}
     if two_level:
         defaults["pc_mg_galerkin"] = "none"
-    solution, stats = krylov_solve(hierarchy.solver_level(0), problem, comm, prefix, configure, rtol, defaults)
+    solution, stats = krylov_solve(hierarchy[0], problem, comm, prefix, configure, rtol, defaults)
     stats["levels"] = chosen
     return solution, stats

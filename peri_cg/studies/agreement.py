@@ -52,7 +52,7 @@ TOLERANCE = 1e-12
 EXCLUDE = [
     r"^versions\b", r"^source$", r"^ranks$", r"^petsc_options\b", r"^stages\[\d+\]\.seconds$",
     r"^estimates\b", r"seconds", r"bytes", r"^notes\b", r"reused_from_cache", r"^files\b",
-    r"(^|\.)date\b", r"(^|\.)time_stamp\b", r"(^|\.)path\b", r"(^|\.)dir\b",
+    r"(^|\.)date\b", r"(^|\.)time_stamp\b", r"(^|\.)path\b", r"(^|\.)dir\b", r"^parallel\b",
 ]
 _EXCLUDE = [re.compile(p) for p in EXCLUDE]
 

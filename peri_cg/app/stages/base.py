@@ -116,7 +116,11 @@ class Context:
     key         the hierarchy cache key;  cache: the cache file;  reused: the reason a stage skips
                 because the cache holds its work (None without a usable cache)
     built_before  levels whose operator the cache held
-    K0          the assembled level-0 stiffness (None when the cache holds it)
+    K0          the assembled level-0 stiffness (None when the cache holds it; a PETSc Mat across
+                the ranks on the distributed route)
+    n_bonds     the body's bonds (counted across the ranks on the distributed route)
+    disc, local, pieces  the distributed route's Discretization, this rank's local model (until
+                the assemble stage) and the piece of every node (app/stages/distributed.py)
     parts       K0 in rank-one parts, when the coarsening method needs them (localized)
     method      the coarsening method of the scene (coarsening.methods.from_scene)
     hierarchy   the coarsening hierarchy (loaded or built)
@@ -143,6 +147,10 @@ class Context:
     reused: str | None = None
     built_before: set = dataclasses.field(default_factory=set)
     K0: Any = None
+    n_bonds: int | None = None
+    disc: Any = None
+    local: Any = None
+    pieces: Any = None
     parts: Any = None
     method: Any = None
     hierarchy: Any = None

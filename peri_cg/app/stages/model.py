@@ -12,6 +12,7 @@ import os
 import numpy as np
 
 from peri_cg.app.scene import Model, build, resolve_region
+from peri_cg.app.stages import distributed as distributed_route
 from peri_cg.app.stages.base import Context, Remap, Stage, remapped
 from peri_cg.coarsening.methods import from_scene
 from peri_cg.errors import InputError, SingularBlock
@@ -55,12 +56,14 @@ def check_outputs(scene, plan, model: Model) -> None:
                        model.tags)
 
 
-def level_sizes(scene, plan, model: Model) -> list[int]:
-    """Nodes of every level, from the node selection alone (no operator): what `check` reports."""
+def level_sizes(scene, plan, model: Model, labels: np.ndarray | None = None) -> list[int]:
+    """Nodes of every level, from the node selection alone (no operator): what `check` reports.
+    `labels`: the piece of every node (default: from the model's bonds)."""
     from peri_cg.coarsening.selection import level_nodes
     from peri_cg.model.bonds import components
 
-    labels = components(model.body.n_nodes, model.bonds)[1]
+    if labels is None:
+        labels = components(model.body.n_nodes, model.bonds)[1]
     floating = scene.section("coarsening").get("floating", "keep")
     with remapped(scene, SELECTION_ERRORS):
         selected = level_nodes(model.body, plan.levels, keep_nodes(scene, plan, model), labels, model.dof, floating)
@@ -78,10 +81,19 @@ def run_model(context: Context) -> None:
     from peri_cg.files import cache as io
 
     scene, plan = context.scene, context.plan
-    model = context.model = build(scene)  # body, regions, materials, cracks, bonds and the problem
+    distributed = plan.route == "distributed"
+    # body, regions, materials, cracks, bonds (on the distributed route: each rank its own) and the problem
+    model = context.model = build(scene, bonds=not distributed)
     context.keep = keep_nodes(scene, plan, model)
     check_outputs(scene, plan, model)
     context.method = from_scene(scene.section("coarsening"))
+    if plan.route_note:
+        context.notes.append(plan.route_note)
+    if distributed:
+        with remapped(scene, (Remap(InputError, "horizon"),)):
+            distributed_route.run_model(context)
+    else:
+        context.n_bonds = model.bonds.n_bonds
     guard_resources(context)
     context.key = key = scene.hierarchy_key(context.keep, model.body)
     context.cache = os.path.join(plan.out_dir, io.HIERARCHY_FILE)
@@ -121,9 +133,8 @@ def guard_resources(context: Context) -> None:
     the stage and the remedy, before anything is assembled when they do not fit the free memory."""
     from peri_cg.app import resources
 
-    rows = context.estimates = resources.estimates(context.plan, context.model,
-                                                   level_sizes(context.scene, context.plan, context.model),
-                                                   context.method)
+    sizes = level_sizes(context.scene, context.plan, context.model, context.pieces)
+    rows = context.estimates = resources.estimates(context.plan, context.model, sizes, context.method, context.n_bonds)
     if context.rank0:
         log.info("estimated memory and time per stage:\n%s", "\n".join(resources.format_estimates(rows)))
     resources.guard(rows)
@@ -133,6 +144,9 @@ def run_assemble(context: Context) -> None:
     from peri_cg.model.assembly import stiffness, stiffness_parts
 
     model = context.model
+    if context.plan.route == "distributed":
+        distributed_route.run_assemble(context)
+        return
     if context.K0 is None:  # the model stage assembles it when it checks a cache file
         context.K0 = stiffness(model.body, model.bonds, model.materials, model.mixing)
     if context.method.needs_parts:
@@ -144,7 +158,9 @@ def run_coarsen(context: Context) -> None:
     from peri_cg.coarsening.hierarchy import coarsen
 
     model, plan = context.model, context.plan
-    if context.hierarchy is None:
+    if plan.route == "distributed":
+        distributed_route.run_coarsen(context, nodal_masses(model))
+    elif context.hierarchy is None:
         table = context.scene.section("coarsening")
         context.hierarchy = coarsen(model.body, context.K0, model.dof, plan.levels, context.keep, context.method,
                                     build=[], floating=table.get("floating", "keep"), comm=context.comm,
@@ -162,7 +178,7 @@ def cached_operators(context: Context) -> str | None:
     return None
 
 
-MODEL = Stage("model", run_model, provides=("model", "keep", "key"), writes=("model", "estimates"))
+MODEL = Stage("model", run_model, provides=("model", "keep", "key"), writes=("model", "estimates", "parallel"))
 ASSEMBLE = Stage("assemble", run_assemble, needs=("model",), provides=("K0",), reuse=lambda context: (
     context.reused if not context.method.needs_parts else cached_operators(context)))
 COARSEN = Stage("coarsen", run_coarsen, needs=("model", "keep"), provides=("hierarchy",), writes=("counts", "coarsening"),

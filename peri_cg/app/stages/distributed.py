@@ -1,0 +1,51 @@
+"""The distributed route of the model, assemble and coarsen stages (plan.route "distributed").
+
+Every rank builds only its part of the model: its owned nodes and their ghosts, with the bonds
+among them cut by the cracks (model/partition.py), then the rows of K^0 it owns, and its share of
+every localized level (coarsening/distributed.py). No rank holds all of the bonds, of K^0, of P
+or of K^m; the body's coordinates, volumes and node sets are replicated (O(N) numbers). The
+later stages read the hierarchy as any other: ``hierarchy[m]`` is a Level on the distributed K^m.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from peri_cg.app.stages.base import Context
+
+
+def run_model(context: Context) -> None:
+    """This rank's local model at the stencil's reach (kept for the assemble stage), the number of
+    bonds of the body and the pieces, from the local bond graphs."""
+    from peri_cg.model import partition
+
+    model, comm = context.model, context.comm
+    context.disc = disc = model.discretization()
+    local = context.local = disc.local(comm, disc.stencil())
+    first, stop = local.nodes[0], local.nodes[0] + local.n_owned
+    lower = local.nodes[local.bonds.pairs].min(axis=1)  # each bond counted by the rank owning its lower node
+    context.n_bonds = int(comm.tompi4py().allreduce(int(np.count_nonzero((lower >= first) & (lower < stop)))))
+    _, context.pieces = partition.components(local, model.body.n_nodes, comm)
+
+
+def run_assemble(context: Context) -> None:
+    """The owned rows of K^0 (a PETSc Mat across the ranks); the local model is dropped after."""
+    from peri_cg.coarsening.distributed import release_freed_memory
+    from peri_cg.model import partition
+
+    model = context.model
+    context.K0 = partition.distributed_stiffness(context.local, model.body.n_nodes, model.materials, context.comm,
+                                                 model.mixing)
+    context.local = None
+    release_freed_memory()
+
+
+def run_coarsen(context: Context, masses: np.ndarray) -> None:
+    """The hierarchy over K^0: node sets of every level; operators built by the coarsen stage."""
+    from peri_cg.coarsening.distributed import DistributedLocalized, hierarchy_on
+
+    table = context.scene.section("coarsening")
+    method = context.method
+    if context.plan.levels > 0:  # plan.route: the localized method at a fixed radius
+        method = DistributedLocalized(context.disc, table.get("radius"), table.get("group"))
+    context.hierarchy = hierarchy_on(context.disc, context.K0, context.pieces, context.comm, context.plan.levels,
+                                     context.keep, method, table.get("floating", "keep"), build=[], mass=masses)
