@@ -33,7 +33,10 @@ reduced copy written to the temporary directory: the same keys, its geometry sca
 displacement scaled, the clamped and pulled end slabs kept 3 spacings wide): about 35 s a run here
 (1/4, 5,000 nodes, took more than 8 minutes serially). The table says "(reduced)".
 
-Prints one row per scene: numbers compared, the largest relative difference and its key, the serial
+The serial run takes the replicated route; the parallel run takes the route of `[parallel] route`
+("auto": distributed where the scene allows it, e.g. plate_distributed_2d), shown per row.
+
+Prints one row per scene: the parallel run's route, numbers compared, the largest relative difference and its key, the serial
 and parallel wall times, PASS/FAIL at the tolerance; then every failing number. Exit code 1 on
 any FAIL (or a run that failed).
 """
@@ -129,7 +132,7 @@ def scene_file(name: str, workdir: Path) -> tuple[Path, str]:
 
 def run_pair(name: str, ranks: int, tolerance: float, workdir: Path, python: str | None = None,
              reuse: bool = False):
-    """(label, Agreement, serial seconds, parallel seconds) for one scene. With `reuse`, the runs
+    """(label, Agreement, serial seconds, parallel seconds, the parallel run's route) for one scene. With `reuse`, the runs
     kept in workdir by an earlier --keep are compared again instead of rerun (when all are there)."""
     scene, label = scene_file(name, workdir)
     runs = [(1, workdir / f"{name}_serial"), (ranks, workdir / f"{name}_ranks{ranks}")]
@@ -144,7 +147,8 @@ def run_pair(name: str, ranks: int, tolerance: float, workdir: Path, python: str
             timing.write_text(json.dumps({"seconds": seconds, "ranks": n}))
         results.append((report, seconds))
     (serial, t1), (parallel, tn) = results
-    return label, agreement.compare(serial, parallel, tolerance), t1, tn
+    route = (parallel.get("parallel") or {}).get("route", "replicated")
+    return label, agreement.compare(serial, parallel, tolerance), t1, tn, route
 
 
 def main(argv=None) -> int:
@@ -168,11 +172,11 @@ def main(argv=None) -> int:
 
     failed = False
     details = []
-    header = (f"| scene | numbers | largest rel diff | at key | serial s | {args.ranks} ranks s | "
-              f"at {args.tolerance:.0e} |")
+    header = (f"| scene | route on {args.ranks} ranks | numbers | largest rel diff | at key | serial s | "
+              f"{args.ranks} ranks s | at {args.tolerance:.0e} |")
     print(f"serial vs mpiexec -n {args.ranks}, |a-b| <= {args.tolerance:g} * max(|a|, |b|, scale)")
     print(header)
-    print("|---|---:|---:|---|---:|---:|---|")
+    print("|---|---|---:|---:|---|---:|---:|---|")
     with tempfile.TemporaryDirectory(prefix="serial_parallel_") as tmp:
         root = Path(args.keep) if args.keep else Path(tmp)
         root.mkdir(parents=True, exist_ok=True)
@@ -180,16 +184,16 @@ def main(argv=None) -> int:
             workdir = root / name
             workdir.mkdir(parents=True, exist_ok=True)
             try:
-                label, result, t1, tn = run_pair(name, args.ranks, args.tolerance, workdir, args.python,
+                label, result, t1, tn, route = run_pair(name, args.ranks, args.tolerance, workdir, args.python,
                                                    args.reuse and bool(args.keep))
             except (RuntimeError, OSError) as error:
                 failed = True
-                print(f"| {name} | - | - | run failed | - | - | FAIL |", flush=True)
+                print(f"| {name} | - | - | - | run failed | - | - | FAIL |", flush=True)
                 details.append(f"{name}: {error}")
                 continue
             verdict = "PASS" if result.passed else "FAIL"
             failed |= not result.passed
-            print(f"| {label} | {result.compared} | {result.worst:.2e} | {result.worst_key} | {t1:.1f} | {tn:.1f} | "
+            print(f"| {label} | {route} | {result.compared} | {result.worst:.2e} | {result.worst_key} | {t1:.1f} | {tn:.1f} | "
                   f"{verdict} |", flush=True)
             if not result.passed:
                 details.append(f"{label}: {result.summary()}")

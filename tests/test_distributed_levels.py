@@ -204,3 +204,50 @@ def test_an_error_on_one_rank_is_raised_on_every_rank(PETSc):
     assert error.value.field == "horizon"
     assert petsc.on_every_rank(comm, comm.getRank) == comm.getRank()
     comm.barrier()  # every rank got here
+
+
+def test_the_tolerance_search_chooses_the_serial_radii(PETSc):
+    """coarsening.tolerance on the distributed route: the serial method's radius search on the
+    same bounds, so the same radii tried, the same level and the same bound, to 1e-12."""
+    disc, keep = _setup("plate-bb-crack")
+    body = disc.body
+    bonds = pc.cut(body, pc.find_bonds(body, disc.horizon), disc.cracks)
+    serial = coarsen(body, pc.stiffness(body, bonds, disc.materials), disc.dof, 1, keep, method="localized",
+                     tolerance=1e-3, group=1, parts=stiffness_parts(body, bonds, disc.materials))
+    with coarsen_distributed(disc, PETSc.COMM_WORLD, 1, keep, group=1, tolerance=1e-3) as dist:
+        mine, want = dist[1].stats, serial[1].stats
+        assert mine["radii_tried"] == want["radii_tried"] and len(want["radii_tried"]) >= 2
+        assert abs(mine["error_bound"] - want["error_bound"]) <= 1e-12 * want["error_bound"] <= 1e-3
+        assert _relative(dist[1].K, serial[1].K) <= 1e-12
+
+
+@pytest.mark.parametrize("name", ["plate-bb-crack", "block-lps"])
+def test_the_distributed_implicit_level_is_the_exact_schur_complement(PETSc, name):
+    """The matrix-free exact level on a distributed K^0 (inner CG across the ranks): its products
+    equal the dense Schur complement's, and its solve and end forces the exact serial level's,
+    to the inner tolerance; its transfer is the exact S."""
+    from peri_cg.coarsening.distributed import DistributedImplicit, hierarchy_on, level0
+
+    disc, keep = _setup(name)
+    body = disc.body
+    x = body.points[:, 0]
+    right = np.flatnonzero(x > x.max() - body.h)
+    problem = Problem([Displacement("left", keep, [0.0] * disc.dof),
+                       Displacement("right", right, [1e-3] + [None] * (disc.dof - 1))], body.volumes, disc.dof,
+                      body.points)
+    keep_all = np.union1d(keep, right)
+    comm = PETSc.COMM_WORLD
+    K0, labels = level0(disc, comm)
+    exact = coarsen(body, petsc.gather_matrix(K0), disc.dof, 1, keep_all, method="exact")
+    with hierarchy_on(disc, K0, labels, comm, 1, keep_all, DistributedImplicit(disc, tolerance=1e-11, radius=1)) as dist:
+        level = dist[1]
+        assert np.array_equal(level.nodes, exact[1].nodes)
+        star = exact[1].K
+        v = np.random.default_rng(1).standard_normal(level.n_dofs)
+        assert np.abs(level.operator @ v - star @ v).max() <= 1e-8 * np.abs(star @ v).max()
+        mine, want = solve(level, problem, comm), solve(exact[1], problem, PETSc.COMM_SELF)
+        assert np.abs(mine.u - want.u).max() <= 1e-8 * np.abs(want.u).max()
+        assert np.abs(mine.forces["right"] - want.forces["right"]).max() <= 1e-8 * np.abs(want.forces["right"]).max()
+        refined = dist.prolong(want.u.ravel(), 1)
+        assert np.abs(refined - exact.refine(want.u, 1).ravel()).max() <= 1e-8 * np.abs(want.u).max()
+        assert 0 < level.stats["error_bound"] < 1e-6

@@ -83,6 +83,27 @@ def test_the_distributed_route_equals_the_replicated_one(tmp_path):
         assert result.passed, (ranks, result.summary())
 
 
+def test_the_distributed_matrix_free_exact_levels_equal_the_serial_ones(tmp_path):
+    """The same plate with method "implicit" (the exact Schur complement, matrix-free): on 2 ranks
+    its inner solves on K_ff run across the ranks (distributed route); the report agrees with the
+    serial one to 1e-12 (measured 7.6e-14)."""
+    import tomllib
+
+    from peri_cg.files import scene_toml
+
+    data = tomllib.loads((SCENES / "plate_distributed_2d.toml").read_text())
+    data["body"]["spacing"] = 0.04
+    data["coarsening"] = {"levels": 2, "method": "implicit", "tolerance": 1e-11, "radius": 1}
+    del data["outputs"]["displacement_figure"]
+    scene = tmp_path / "plate_implicit.toml"
+    scene.write_text(scene_toml.dumps(data))
+    serial, parallel = (agreement.run_scene(scene, tmp_path / f"ranks{n}", n, timeout=300)[0] for n in (1, 2))
+    assert parallel["parallel"]["route"] == "distributed" and serial["parallel"]["route"] == "replicated"
+    assert parallel["levels"][1]["error_bound"] < 1e-8
+    result = agreement.compare(serial, parallel, 1e-12)
+    assert result.compared > 40 and result.passed, result.summary()
+
+
 def test_compare_scales_and_exclusions():
     """The comparison itself: timings ignored, zeros judged against their family, relative errors
     absolutely, strings exactly."""

@@ -254,7 +254,6 @@ def localized_scene(**outputs) -> dict:
 
 @pytest.mark.parametrize("change, field", [
     (lambda d: d["coarsening"].update(method="exact", radius=None), "coarsening.method"),
-    (lambda d: d["coarsening"].update(radius=None, tolerance=1e-6), "coarsening.tolerance"),
     (lambda d: d["outputs"].update(stability=True), "outputs.stability"),
     (lambda d: d["outputs"].update(refine={"region": "right"}), "outputs.refine"),
     (lambda d: d["outputs"].update(hierarchy_file=True), "outputs.hierarchy_file"),
@@ -292,12 +291,17 @@ def test_a_level0_scene_takes_the_distributed_route_with_any_method():
     assert make_plan(parsed(data), ranks=2).route == "distributed"
 
 
-def test_the_distributed_route_in_process_on_one_rank_matches_the_replicated_run(tmp_path):
+@pytest.mark.parametrize("coarsening", [{"method": "localized", "radius": 2},
+                                        {"method": "implicit", "tolerance": 1e-11, "radius": 1}],
+                         ids=["localized", "implicit"])
+def test_the_distributed_route_in_process_on_one_rank_matches_the_replicated_run(tmp_path, coarsening):
     """route = "distributed" on one rank (the same stages, no global bonds): the same levels,
-    forces and bounds as the replicated run, to 1e-12; the report says which route ran."""
+    forces and bounds as the replicated run, to 1e-12; the report says which route ran. The
+    implicit (matrix-free exact) levels agree too: the same inner and outer CG iterations."""
     from peri_cg.studies import agreement
 
     data = localized_scene(vtu=True)
+    data["coarsening"] = {"levels": 2, **coarsening}
     data["crack"] = [{"segment": [[0.4, 0.0], [0.4, 0.12]]}]
     replicated = run_inprocess(data, tmp_path / "replicated")
     data["parallel"] = {"route": "distributed"}

@@ -135,12 +135,9 @@ def blockers(scene: Scene, plan: Plan) -> list[str]:
     coarsening = scene.section("coarsening")
     method = coarsening.get("method", "exact")
     out = []
-    if plan.levels > 0 and method != "localized":
+    if plan.levels > 0 and method not in ("localized", "implicit"):
         out.append(f"coarsening.method = {method!r} builds every level on each rank (the distributed route coarsens "
-                   f"with method 'localized' at a fixed radius)")
-    if plan.levels > 0 and method == "localized" and "tolerance" in coarsening:
-        out.append("coarsening.tolerance: the radius search runs on the replicated route only (give "
-                   "coarsening.radius instead)")
+                   f"with method 'localized' or 'implicit')")
     for field, wanted in (("outputs.stability", plan.stability), ("outputs.micromodulus_figure",
                           plan.micromodulus_node is not None), ("outputs.refine", plan.refine is not None),
                           ("outputs.error_vs_runtime", plan.error_vs_runtime), ("outputs.hierarchy_file",

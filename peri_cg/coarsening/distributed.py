@@ -23,7 +23,21 @@ bound is the same on any rank count).
 
 On any rank count the levels equal the serial localized levels at the same radius and group to
 round-off (tests/test_distributed_levels.py, 1 to 3 ranks), and so is the bound: both routes
-compute it with the same routines (linalg/bounds.py).
+compute it with the same routines (linalg/bounds.py). With a `tolerance` the radius of each
+level is chosen by the serial method's search (localized.search_radius) on those bounds, so the
+same radii are chosen.
+
+The methods, as Coarseners of a coarsening.hierarchy.Hierarchy (`DistributedHierarchy`):
+
+* `DistributedLocalized`: the above, per level;
+* `DistributedImplicit`: the exact Schur complement, matrix-free (linalg/implicit.py
+  ImplicitSchur of the distributed K^0: its blocks as distributed sub-matrices, the inner CG on
+  K_ff across the ranks), preconditioned by the distributed localized level: the exact route at
+  scale.
+
+`level0` assembles K^0 and finds the pieces; `hierarchy_on` chooses the node sets and builds the
+levels; `coarsen_distributed` does both (the Python API); the scene pipeline calls the two
+steps from its assemble and coarsen stages (app/stages/distributed.py).
 """
 from __future__ import annotations
 
@@ -36,8 +50,9 @@ from scipy.spatial import cKDTree
 
 from peri_cg.coarsening.base import LevelBuild
 from peri_cg.coarsening.hierarchy import Hierarchy, Level
+from peri_cg.coarsening.implicit import Implicit
 from peri_cg.coarsening.interpolation import first_guess
-from peri_cg.coarsening.localized import DEFAULT_RADIUS, Builder, Localized, certificate
+from peri_cg.coarsening.localized import DEFAULT_RADIUS, Builder, Localized, certificate, search_radius
 from peri_cg.coarsening.selection import level_nodes
 from peri_cg.errors import InputError
 from peri_cg.linalg import petsc
@@ -241,21 +256,32 @@ class DistributedTransfer:
 
 
 class DistributedLocalized(Localized):
-    """The localized method (route "direct", fixed radius) on a distributed K^0: each level is
-    `localized_level` across the hierarchy's communicator, its operator a PetscOperator and its
-    transfer a DistributedTransfer. `describe` is the serial method's: it is the same level."""
+    """The localized method (route "direct") on a distributed K^0: each level is `localized_level`
+    across the hierarchy's communicator at a fixed `radius`, or at the radius `tolerance` chooses
+    (the serial method's search, localized.search_radius: the bounds are the same, so are the
+    radii); its operator is a PetscOperator and its transfer a DistributedTransfer. `describe` is
+    the serial method's: it is the same level."""
 
-    def __init__(self, disc: Discretization, radius: int | None = None, group: int | None = None, certify: bool = True):
-        super().__init__(radius=radius, group=group)
-        self.disc, self.certify = disc, certify
+    def __init__(self, disc: Discretization, radius: int | None = None, group: int | None = None, certify: bool = True,
+                 tolerance: float | None = None):
+        super().__init__(radius=radius, group=group, tolerance=tolerance)
+        self.disc, self.certify = disc, certify or tolerance is not None
         self._built: list = []
 
     def build(self, hierarchy, m: int) -> LevelBuild:
         from peri_cg.linalg.operator import PetscOperator
 
-        K0 = hierarchy.levels[0].operator.mat
-        P, K, stats = localized_level(self.disc, K0, hierarchy.levels[m].nodes, m, hierarchy.comm,
-                                      self.radius or DEFAULT_RADIUS, self.group, self.certify)
+        K0, nodes, comm = hierarchy.levels[0].operator.mat, hierarchy.levels[m].nodes, hierarchy.comm
+
+        def attempt(radius):
+            built = localized_level(self.disc, K0, nodes, m, comm, radius, self.group, self.certify)
+            return built, built[2]
+
+        if self.tolerance is None:
+            (P, K, stats), _ = attempt(self.radius or DEFAULT_RADIUS)
+        else:
+            (P, K, _), stats = search_radius(attempt, self.tolerance, m,
+                                             discard=lambda built: (built[0].destroy(), built[1].destroy()))
         self._built += [P, K]
         return LevelBuild(PetscOperator(K), DistributedTransfer(P, 0, m), stats)
 
@@ -268,6 +294,44 @@ class DistributedLocalized(Localized):
         for mat in self._built:
             mat.destroy()
         self._built = []
+
+
+class DistributedImplicit(Implicit):
+    """The implicit method (the exact Schur complement, matrix-free) on a distributed K^0: K^m x =
+    K_cc x - K_cf K_ff^-1 K_fc x with the inner CG on K_ff across the ranks (linalg/implicit.py
+    ImplicitSchur of the distributed K^0), preconditioned in the outer solve by the distributed localized level at
+    `radius`; the transfer is the exact S = [I; -K_ff^-1 K_fc], applied by the same inner solves.
+    Nothing of size n_m^2 is formed and no rank holds all of K^0: the exact route at scale."""
+
+    def __init__(self, disc: Discretization, tolerance: float = 1e-10, radius: int = 2):
+        super().__init__(tolerance=tolerance, radius=radius)
+        self.disc = disc
+        self._preconditioners: list = []
+
+    def build(self, hierarchy, m: int) -> LevelBuild:
+        from petsc4py import PETSc
+
+        from peri_cg.coarsening.implicit import ImplicitTransfer
+        from peri_cg.linalg.implicit import ImplicitSchur
+        from peri_cg.linalg.operator import PetscOperator
+
+        K0, level = hierarchy.levels[0].operator.mat, hierarchy.levels[m]
+        P, K_local, _ = localized_level(self.disc, K0, level.nodes, m, hierarchy.comm, self.radius, certify=False)
+        P.destroy()
+        self._preconditioners.append(K_local)
+        kept = (level.dof * level.nodes[:, None] + np.arange(level.dof)).ravel()
+        op = ImplicitSchur(K0, kept, PetscOperator(K_local), self.tolerance, f"implicit_l{m}_inner_")
+        self._operators.append(op)
+        lam_min = certified_lambda_min_mat(op.K_ff.mat)
+        gershgorin = float(op.K_ff.mat.norm(PETSc.NormType.INFINITY))
+        stats = {"error_bound": min(1.0, gershgorin / lam_min * self.tolerance), "cond_ff_bound": gershgorin / lam_min}
+        return LevelBuild(op, ImplicitTransfer(op, 0, m), stats)
+
+    def release(self):
+        super().release()
+        for mat in self._preconditioners:
+            mat.destroy()
+        self._preconditioners = []
 
 
 class DistributedHierarchy(Hierarchy):
@@ -336,12 +400,15 @@ def hierarchy_on(disc: Discretization, K0, labels: np.ndarray, comm, levels: int
 
 def coarsen_distributed(disc: Discretization, comm, levels: int, keep: Sequence[int] | np.ndarray = (),
                         radius: int = DEFAULT_RADIUS, group: int | None = None, floating: str = "keep",
-                        certify: bool = True, build=None, mass: np.ndarray | None = None) -> DistributedHierarchy:
+                        certify: bool = True, build=None, mass: np.ndarray | None = None,
+                        tolerance: float | None = None) -> DistributedHierarchy:
     """A distributed localized hierarchy of `levels` coarse levels (route "direct": every level
-    from level 0, as the serial localized method), at a fixed `radius` and `group`; operators
-    built for the levels in `build` (default: all)."""
+    from level 0, as the serial localized method), at a fixed `radius` and `group`, or at the
+    radius per level that `tolerance` chooses (then `radius` is ignored); operators built for the
+    levels in `build` (default: all)."""
     if not isinstance(levels, (int, np.integer)) or levels < 0:
         raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
-    method = DistributedLocalized(disc, radius, group, certify)  # the knobs checked before K^0 is assembled
+    # the knobs checked before K^0 is assembled
+    method = DistributedLocalized(disc, None if tolerance is not None else radius, group, certify, tolerance)
     K0, labels = level0(disc, comm)
     return hierarchy_on(disc, K0, labels, comm, levels, keep, method, floating, build, mass)

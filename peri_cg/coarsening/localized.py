@@ -124,29 +124,12 @@ class Localized(Coarsener):
             1.5 if dim <= 2 else 2.0)}
 
     def _search(self, builder: Builder):
-        """The smallest tried radius whose bound meets the tolerance (or MAX_RADIUS): radius 2, then
-        the radius predicted from the bound's decay (DECAY per cell at first, then as measured)."""
-        tried = {}
-        radius = 2
-        while True:
+        """The serial radius search (`search_radius`) on this level's builder."""
+        def attempt(radius):
             P = builder.prolongation(radius, self.group)
-            tried[radius] = (P, builder.bounds(P))
-            bound = tried[radius][1]["error_bound"]
-            if bound <= self.tolerance or radius >= MAX_RADIUS:
-                break
-            known = sorted((r, s["error_bound"]) for r, (_, s) in tried.items() if np.isfinite(s["error_bound"]))
-            rate = DECAY
-            if len(known) >= 2 and known[-2][1] > known[-1][1] > 0:
-                rate = (known[-1][1] / known[-2][1]) ** (1.0 / (known[-1][0] - known[-2][0]))
-            rate = min(max(rate, 0.02), 0.8)
-            last = known[-1][1] if known else 1.0
-            needed = radius + int(np.ceil(np.log(self.tolerance / last) / np.log(rate))) if known else radius + 2
-            radius = min(MAX_RADIUS, max(needed, radius + 1))
-        P, stats = tried[radius]
-        if stats["error_bound"] > self.tolerance:
-            log.warning("level %d: error bound %.1e above the tolerance %.0e at the largest radius %d",
-                        builder.m, stats["error_bound"], self.tolerance, radius)
-        return P, dict(stats, radii_tried=sorted(tried))
+            return P, builder.bounds(P)
+
+        return search_radius(attempt, self.tolerance, builder.m)
 
     def work_error_bound(self, hierarchy, m: int, u: np.ndarray) -> float:
         """u^T (K^m - K*) u = (D u)^T K_ff (D u) = ||K_ff^-1/2 R u||^2 <= ||R u||^2 / lambda_min(K_ff):
@@ -287,6 +270,36 @@ class Builder:
         self.coarse = sp.csr_matrix(0.5 * (K + K.T))
         top = largest_eigenvalue(K)  # a Ritz value (Krylov-Schur): it lies below lambda_max(K^m)
         return certificate(norm_R, lam_min, top)
+
+
+def search_radius(attempt, tolerance: float, m: int, discard=None):
+    """The smallest tried radius whose bound meets `tolerance` (or MAX_RADIUS): radius 2, then the
+    radius predicted from the bound's decay (DECAY per cell at first, then as measured).
+    `attempt(radius)` builds the level at that radius and returns (what it built, its bounds);
+    `discard(built)` frees a rejected try (each is rejected before the next is built). Returns
+    (the chosen build, its bounds with `radii_tried`): the last try. The serial and the
+    distributed localized methods search with it, so they choose the same radii."""
+    bounds, radius, built = {}, 2, None
+    while True:
+        if built is not None and discard is not None:
+            discard(built)
+        built, bounds[radius] = attempt(radius)
+        bound = bounds[radius]["error_bound"]
+        if bound <= tolerance or radius >= MAX_RADIUS:
+            break
+        known = sorted((r, s["error_bound"]) for r, s in bounds.items() if np.isfinite(s["error_bound"]))
+        rate = DECAY
+        if len(known) >= 2 and known[-2][1] > known[-1][1] > 0:
+            rate = (known[-1][1] / known[-2][1]) ** (1.0 / (known[-1][0] - known[-2][0]))
+        rate = min(max(rate, 0.02), 0.8)
+        last = known[-1][1] if known else 1.0
+        needed = radius + int(np.ceil(np.log(tolerance / last) / np.log(rate))) if known else radius + 2
+        radius = min(MAX_RADIUS, max(needed, radius + 1))
+    stats = bounds[radius]
+    if stats["error_bound"] > tolerance:
+        log.warning("level %d: error bound %.1e above the tolerance %.0e at the largest radius %d",
+                    m, stats["error_bound"], tolerance, radius)
+    return built, dict(stats, radii_tried=sorted(bounds))
 
 
 def certificate(norm_R: float, lam_min: float, top: float) -> dict:

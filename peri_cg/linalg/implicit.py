@@ -8,6 +8,10 @@ a few dozen sparse products of K_ff: O(N) at the tolerance `rtol` of the inner s
 solves are PETSc KSP cg under the options prefix `prefix` (default preconditioner: Jacobi; e.g.
 ``-implicit_l1_inner_pc_type gamg``). Nothing of size n_c^2 is ever formed.
 
+K is scipy (one process) or a distributed PETSc Mat: then the four blocks are distributed
+sub-matrices (PetscOperator.block) and the inner CG runs across the ranks; products take and give
+whole vectors on every rank (the level's vectors, O(n_m), are replicated like the solutions).
+
 `ImplicitSchur` is a LevelOperator: products, blocks (a block costs one product per column or
 row, whichever is fewer), a PETSc shell Mat for outer Krylov solves, with `preconditioner` (any
 LevelOperator close to K*, e.g. the localized level) as the Pmat the outer PC factors.
@@ -19,22 +23,20 @@ import scipy.sparse as sp
 
 from peri_cg.errors import SolverError
 from peri_cg.linalg import petsc as pp
-from peri_cg.linalg.operator import LevelOperator, SparseOperator
+from peri_cg.linalg.operator import LevelOperator, PetscOperator, as_operator
 
 
 class ImplicitSchur(LevelOperator):
     kind = "implicit"
     stored = False
 
-    def __init__(self, K: sp.spmatrix, kept: np.ndarray, preconditioner: LevelOperator, rtol: float = 1e-10,
+    def __init__(self, K, kept: np.ndarray, preconditioner: LevelOperator, rtol: float = 1e-10,
                  prefix: str = "implicit_inner_"):
-        K = sp.csr_matrix(K)
+        whole = as_operator(K)  # scipy: blocks in scipy; a distributed PETSc Mat: distributed blocks
         self.kept = np.asarray(kept)
-        self.free = np.setdiff1d(np.arange(K.shape[0]), self.kept)
-        self.K_cc = K[self.kept][:, self.kept]
-        self.K_cf = K[self.kept][:, self.free]
-        self.K_fc = K[self.free][:, self.kept]
-        self.K_ff = SparseOperator(K[self.free][:, self.free])
+        self.free = np.setdiff1d(np.arange(whole.n), self.kept)
+        self.K_cc, self.K_cf, self.K_fc, self.K_ff = (whole.block(rows, cols) for rows, cols in (
+            (self.kept, self.kept), (self.kept, self.free), (self.free, self.kept), (self.free, self.free)))
         self.preconditioner = preconditioner
         self.rtol, self.prefix = rtol, prefix
         self.inner_iterations = 0
@@ -43,12 +45,13 @@ class ImplicitSchur(LevelOperator):
 
     # -- the inner solver ------------------------------------------------------------------------
     def _inner(self):
+        """The inner KSP (cg, Jacobi) on K_ff: on one process for a scipy K, across the ranks of a
+        distributed one (its own sub-matrix, not copied)."""
         from petsc4py import PETSc
 
         if self._ksp is None:
-            comm = PETSc.COMM_SELF
-            self._A = self.K_ff.to_petsc(comm)
-            self._ksp = PETSc.KSP().create(comm)
+            self._A = self.K_ff.mat if isinstance(self.K_ff, PetscOperator) else self.K_ff.to_petsc(PETSc.COMM_SELF)
+            self._ksp = PETSc.KSP().create(self._A.getComm())
             self._ksp.setOptionsPrefix(self.prefix)
             self._ksp.setOperators(self._A)
             self._ksp.setType("cg")
@@ -64,8 +67,9 @@ class ImplicitSchur(LevelOperator):
         columns = rhs.reshape(len(self.free), -1)
         out = np.empty_like(columns)
         with pp.destroying(*self._A.createVecs()) as (x, b):
+            lo, hi = b.getOwnershipRange()
             for j in range(columns.shape[1]):
-                b.setArray(columns[:, j])
+                b.setArray(columns[lo:hi, j])
                 x.set(0.0)
                 ksp.solve(b, x)
                 if ksp.getConvergedReason() < 0:
@@ -73,14 +77,18 @@ class ImplicitSchur(LevelOperator):
                                       f"{ksp.getConvergedReason()} after {ksp.getIterationNumber()} iterations "
                                       f"(options prefix -{self.prefix})")
                 self.inner_iterations += ksp.getIterationNumber()
-                out[:, j] = x.getArray()
+                out[:, j] = pp.gather_vector(x)
         return out.reshape(rhs.shape)
 
     def destroy(self):
         if self._ksp is not None:
             self._ksp.destroy()
-            self._A.destroy()
+            if not isinstance(self.K_ff, PetscOperator):  # else _A is K_ff's own Mat, destroyed below
+                self._A.destroy()
             self._ksp = self._A = None
+        for block in (self.K_cc, self.K_cf, self.K_fc, self.K_ff):
+            if isinstance(block, PetscOperator):
+                block.destroy()
 
     # -- the LevelOperator interface -------------------------------------------------------------
     @property
@@ -132,8 +140,7 @@ class ImplicitSchur(LevelOperator):
 
     @property
     def memory_bytes(self) -> int:
-        blocks = (self.K_cc, self.K_cf, self.K_fc, self.K_ff.array)
-        return int(sum(B.data.nbytes + B.indices.nbytes + B.indptr.nbytes for B in blocks))
+        return int(sum(B.memory_bytes for B in (self.K_cc, self.K_cf, self.K_fc, self.K_ff)))
 
     def symmetry_error(self) -> float:
         rng = np.random.default_rng(0)

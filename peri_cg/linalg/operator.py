@@ -228,8 +228,19 @@ class PetscOperator(LevelOperator):
     def array(self) -> sp.csr_matrix:
         return pp.gather_matrix(self.mat)
 
-    def block(self, rows, cols) -> SparseOperator:
-        return SparseOperator(self.array[rows][:, cols])
+    def block(self, rows, cols) -> LevelOperator:
+        """K[rows][:, cols]: distributed (each rank keeps its own rows and columns of the block,
+        MatCreateSubMatrix) for increasing index sets; gathered (scipy) otherwise."""
+        from petsc4py import PETSc
+
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        if not all(len(i) and np.all(np.diff(i) > 0) for i in (rows, cols)):
+            return SparseOperator(self.array[rows][:, cols])
+        (r0, r1), (c0, c1) = self.mat.getOwnershipRange(), self.mat.getOwnershipRangeColumn()
+        comm = self.mat.getComm()
+        with pp.destroying(index_set(rows[(rows >= r0) & (rows < r1)], comm),
+                           index_set(cols[(cols >= c0) & (cols < c1)], comm)) as (row_set, col_set):
+            return PetscOperator(self.mat.createSubMatrix(row_set, col_set))
 
     def to_dense(self) -> np.ndarray:
         return self.array.toarray()
@@ -240,7 +251,7 @@ class PetscOperator(LevelOperator):
 
     def __matmul__(self, x):
         x = np.asarray(x, dtype=float)
-        columns = x.reshape(self.n, -1)
+        columns = x.reshape(self.shape[1], -1)  # a block (operator.block) need not be square
         out = np.empty((self.shape[0], columns.shape[1]))
         with pp.destroying(*self.mat.createVecs()) as (right, left):
             lo, hi = right.getOwnershipRange()
@@ -248,7 +259,7 @@ class PetscOperator(LevelOperator):
                 right.setArray(columns[lo:hi, j])
                 self.mat.mult(right, left)
                 out[:, j] = pp.gather_vector(left)
-        return out.reshape(x.shape) if x.ndim == 1 else out
+        return out[:, 0] if x.ndim == 1 else out
 
     def scaled(self, d: np.ndarray) -> PetscOperator:
         B = self.mat.duplicate(copy=True)
@@ -296,6 +307,13 @@ class PetscOperator(LevelOperator):
 
     def destroy(self):
         self.mat.destroy()
+
+
+def index_set(indices: np.ndarray, comm):
+    """A PETSc index set of these global indices on `comm` (the caller destroys it)."""
+    from petsc4py import PETSc
+
+    return PETSc.IS().createGeneral(np.asarray(indices).astype(PETSc.IntType), comm=comm)
 
 
 def as_operator(K) -> LevelOperator:

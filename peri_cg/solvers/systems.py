@@ -100,8 +100,8 @@ def matrix_free_system(op: LevelOperator, f, fixed, values, comm) -> System:
     lifted = np.zeros(op.n)
     lifted[fixed] = values
     rhs = f[free] - (op @ lifted)[free]
-    A = FreeBlock(op, free).to_petsc(comm)
     P = op.preconditioner.block(free, free).to_petsc(comm)
+    A = FreeBlock(op, free).to_petsc(comm, P.getLocalSize()[0])  # laid out as P (distributed or not)
     b, x, full = _free_vectors(A, rhs, op.n, free, fixed, values, 1.0)
     return System(A, b, x, "mumps", full, P=P, ksp_type="cg", rtol=getattr(op, "rtol", 1e-10))
 
@@ -128,11 +128,14 @@ class FreeBlock:
     def __init__(self, op: LevelOperator, free: np.ndarray):
         self.op, self.free = op, free
 
-    def to_petsc(self, comm):
+    def to_petsc(self, comm, local_rows: int | None = None):
+        """The shell on `comm`: this rank's `local_rows` (default: its node range's) of the free DOFs."""
         from petsc4py import PETSc
 
-        first, stop = pp.node_range(len(self.free), comm)
-        sizes = ((stop - first, len(self.free)), (stop - first, len(self.free)))
+        if local_rows is None:
+            first, stop = pp.node_range(len(self.free), comm)
+            local_rows = stop - first
+        sizes = ((local_rows, len(self.free)), (local_rows, len(self.free)))
         A = PETSc.Mat().createPython(sizes, context=self, comm=comm)
         A.setUp()
         return A

@@ -41,11 +41,14 @@ def run_assemble(context: Context) -> None:
 
 def run_coarsen(context: Context, masses: np.ndarray) -> None:
     """The hierarchy over K^0: node sets of every level; operators built by the coarsen stage."""
-    from peri_cg.coarsening.distributed import DistributedLocalized, hierarchy_on
+    from peri_cg.coarsening.distributed import DistributedImplicit, DistributedLocalized, hierarchy_on
 
     table = context.scene.section("coarsening")
     method = context.method
-    if context.plan.levels > 0:  # plan.route: the localized method at a fixed radius
-        method = DistributedLocalized(context.disc, table.get("radius"), table.get("group"))
+    if context.plan.levels > 0 and method.name == "localized":  # plan.route: localized or implicit
+        method = DistributedLocalized(context.disc, table.get("radius"), table.get("group"),
+                                      tolerance=table.get("tolerance"))
+    elif context.plan.levels > 0:
+        method = DistributedImplicit(context.disc, method.tolerance, method.radius)
     context.hierarchy = hierarchy_on(context.disc, context.K0, context.pieces, context.comm, context.plan.levels,
                                      context.keep, method, table.get("floating", "keep"), build=[], mass=masses)
