@@ -35,13 +35,20 @@ import time
 import numpy as np
 
 from peri_cg.files.cache import atomic_text
+from peri_cg.studies.cost_model import CLUSTER, fit, message_seconds, per_rank
 from peri_cg.studies.footprint import Stages, max_op, status
 
 BEGIN, END = "<!-- distributed:begin -->", "<!-- distributed:end -->"
-STAGES = ["K0", "selection", "level 1", "level 2", "factor L0", "solve MG", "solve GAMG"]
+# The coarse levels of each dimension (2D: levels 1-2, radius 1, group 1; 3D: level 1, radius 1,
+# group 2, as scripts/scaling.py), and the stages each worker meters.
+LEVELS = {2: ([1, 2], 1, 1), 3: ([1], 1, 2)}
 
 
-def worker(n: int, out: str):
+def stages_of(dim: int) -> list[str]:
+    return ["K0", "selection"] + [f"level {m}" for m in LEVELS[dim][0]] + ["factor L0", "solve MG", "solve GAMG"]
+
+
+def worker(dim: int, n: int, out: str):
     import petsc4py
 
     petsc4py.init(sys.argv[:1] + [a for a in sys.argv if a.startswith("-log")])
@@ -63,12 +70,17 @@ def worker(n: int, out: str):
     stage = Stages(comm, before=release_freed_memory if trim else None)
     base = comm.tompi4py().allreduce(status("VmRSS"), op=max_op())
     h = 1.0 / n
-    body = pc.grid((2.0, 1.0), h, thickness=10 * h)
-    disc = Discretization(body, 3.015 * h, pc.BondBased(youngs_modulus=1e9))
+    levels, radius, group = LEVELS[dim]
+    if dim == 2:
+        body = pc.grid((2.0, 1.0), h, thickness=10 * h)
+        disc = Discretization(body, 3.015 * h, pc.BondBased(youngs_modulus=1e9))
+    else:
+        body = pc.grid((2.0, 1.0, 1.0), h)
+        disc = Discretization(body, 2.015 * h, pc.LPS.from_youngs(1e9, 0.25))
     x = body.points[:, 0]
     left, right = np.flatnonzero(x < 2 * h), np.flatnonzero(x > 2.0 - 2 * h)
-    problem = Problem([Displacement("left", left, [0.0, 0.0]), Displacement("right", right, [2e-3, None])],
-                      body.volumes, 2, body.points)
+    problem = Problem([Displacement("left", left, [0.0] * dim), Displacement("right", right, [2e-3] + [None] * (dim - 1))],
+                      body.volumes, dim, body.points)
     with stage("K0"):
         local = disc.local(comm, disc.stencil())
         ghosts = comm.tompi4py().allgather(len(local.nodes) - local.n_owned)
@@ -76,15 +88,15 @@ def worker(n: int, out: str):
     with stage("selection"):
         _, labels = partition.components(local, body.n_nodes, comm)
         del local
-        hierarchy = hierarchy_on(disc, K0, labels, comm, 2, problem.nodes_to_keep(),
-                                 DistributedLocalized(disc, radius=1, group=1, certify=False), build=[])
-    for m in (1, 2):
+        hierarchy = hierarchy_on(disc, K0, labels, comm, levels[-1], problem.nodes_to_keep(),
+                                 DistributedLocalized(disc, radius=radius, group=group, certify=False), build=[])
+    for m in levels:
         with stage(f"level {m}"):
             hierarchy[m]
     with hierarchy:
         finest = hierarchy[0]
         fixed, values = problem.constraints(finest)
-        system = in_place_system(finest.operator, problem.load(finest), fixed, values, 2, comm, None)
+        system = in_place_system(finest.operator, problem.load(finest), fixed, values, dim, comm, None)
         with pp.destroying(system.A, system.b, system.x), stage("factor L0"):
             with pp.destroying(PETSc.KSP().create(comm)) as ksp:
                 ksp.setOperators(system.A)
@@ -93,13 +105,13 @@ def worker(n: int, out: str):
                 ksp.getPC().setFactorSolverType("mumps")
                 ksp.setUp()
         with stage("solve MG"):
-            mg_solution, mg = solve_multigrid_distributed(hierarchy, problem, comm, levels=[0, 2])
+            mg_solution, mg = solve_multigrid_distributed(hierarchy, problem, comm, levels=[0, levels[-1]])
         with stage("solve GAMG"):
             gamg_solution, gamg = krylov_solve(finest, problem, comm, "gamg_", lambda ksp, A, owned: ksp.getPC().setType("gamg"))
         agree = float(np.abs(mg_solution.u - gamg_solution.u).max() / np.abs(gamg_solution.u).max())
-        nnz = [int(hierarchy[m].operator.mat.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"]) for m in range(3)]
+        nnz = [int(hierarchy[m].operator.mat.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"]) for m in [0] + levels]
     if comm.getRank() == 0:
-        record = {"n": n, "ranks": comm.getSize(), "dofs": 2 * body.n_nodes, "nonzeros": nnz,
+        record = {"dim": dim, "n": n, "ranks": comm.getSize(), "dofs": dim * body.n_nodes, "nonzeros": nnz,
                   "ghost_nodes": ghosts, "mg": {k: mg[k] for k in ("iterations", "setup_seconds", "solve_seconds",
                                                                    "operator_complexity")},
                   "gamg": {k: gamg[k] for k in ("iterations", "setup_seconds", "solve_seconds", "operator_complexity")},
@@ -108,9 +120,9 @@ def worker(n: int, out: str):
             json.dump(record, f)
 
 
-def run(n: int, ranks: int, folder: str, trim: bool = True) -> dict:
-    out = os.path.join(folder, f"distributed_{n}_{ranks}.json")
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", str(n), out] + ([] if trim else ["--no-trim"])
+def run(dim: int, n: int, ranks: int, folder: str, trim: bool = True) -> dict:
+    out = os.path.join(folder, f"distributed_{dim}d_{n}_{ranks}.json")
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", str(dim), str(n), out] + ([] if trim else ["--no-trim"])
     if ranks > 1:
         cmd = ["mpiexec", "--oversubscribe", "-n", str(ranks)] + cmd
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMP_NUM_THREADS="1",
@@ -126,20 +138,33 @@ def peak(record: dict) -> float:
 
 
 def tables(results: list[dict]) -> str:
-    head = "| DOFs | ranks | ghosts per rank | " + " | ".join(STAGES) + " | peak MB per rank | MG its (GAMG) |"
-    lines = ["Seconds / own MB of each stage (largest over the ranks), and the largest peak of any rank.", "",
-             head, "|" + "---:|" * (len(STAGES) + 5)]
+    lines = []
+    for dim in sorted({r.get("dim", 2) for r in results}):
+        rs = [r for r in results if r.get("dim", 2) == dim]
+        lines += dimension_tables(rs, dim) + model_tables(rs, dim)
+    return "\n".join(lines) + "\n"
+
+
+def dimension_tables(results: list[dict], dim: int) -> list[str]:
+    stages = stages_of(dim)
+    levels = LEVELS[dim][0]
+    body = ("a bond-based plate of 2n x n nodes, levels 1-2 at radius 1, group 1" if dim == 2 else
+            "an LPS block of 2n x n x n nodes, level 1 at radius 1, group 2")
+    head = "| DOFs | ranks | ghosts per rank | " + " | ".join(stages) + " | peak MB per rank | MG its (GAMG) |"
+    lines = [f"**{dim}D** ({body}). Seconds / own MB of each stage (largest over the ranks), and the largest peak "
+             "of any rank.", "", head, "|" + "---:|" * (len(stages) + 5)]
     for r in results:
-        cells = [f"{r['stages'][s]['seconds']:.2f} / {max(r['stages'][s]['own_mb']):.0f}" for s in STAGES]
+        cells = [f"{r['stages'][s]['seconds']:.2f} / {max(r['stages'][s]['own_mb']):.0f}" for s in stages]
         lines.append(f"| {r['dofs']} | {r['ranks']} | {max(r['ghost_nodes'])} | " + " | ".join(cells)
                      + f" | {peak(r):.0f} | {r['mg']['iterations']} ({r['gamg']['iterations']}) |")
-    lines += ["", "The peak of each stage (MB, the largest rank): what is live during it, the stage's own work included.",
-              "", "| DOFs | ranks | " + " | ".join(STAGES) + " |", "|" + "---:|" * (len(STAGES) + 2)]
+    lines += ["", f"{dim}D: the peak of each stage (MB, the largest rank): what is live during it, the stage's own work "
+              "included.", "", "| DOFs | ranks | " + " | ".join(stages) + " |", "|" + "---:|" * (len(stages) + 2)]
     for r in results:
-        lines.append(f"| {r['dofs']} | {r['ranks']} | " + " | ".join(f"{max(r['stages'][s]['peak_mb']):.0f}" for s in STAGES)
+        lines.append(f"| {r['dofs']} | {r['ranks']} | " + " | ".join(f"{max(r['stages'][s]['peak_mb']):.0f}" for s in stages)
                      + " |")
-    lines += ["", "Peak memory per rank, 2 ranks against 1 (target <= 0.6), and the total set-up + solve time of "
-              "PCMG (hierarchy build included: levels 1-2 + solve MG) against GAMG's:", "",
+    lines += ["", f"{dim}D: peak memory per rank, 2 ranks against 1 (target <= 0.6), and the total set-up + solve time "
+              f"of PCMG (hierarchy build included: level{'s' if len(levels) > 1 else ''} "
+              f"{'-'.join(map(str, levels))} + solve MG) against GAMG's:", "",
               "| DOFs | peak 1 rank MB | peak 2 ranks MB | ratio | target | PCMG total s (1 / 2 ranks) | GAMG s (1 / 2) |",
               "|---:|---:|---:|---:|---|---:|---:|"]
     by = {(r["dofs"], r["ranks"]): r for r in results}
@@ -150,12 +175,51 @@ def tables(results: list[dict]) -> str:
         ratio = peak(two) / peak(one)
 
         def mg_total(r):
-            return sum(r["stages"][s]["seconds"] for s in ("level 1", "level 2", "solve MG"))
+            return sum(r["stages"][s]["seconds"] for s in [f"level {m}" for m in levels] + ["solve MG"])
 
         lines.append(f"| {dofs} | {peak(one):.0f} | {peak(two):.0f} | {ratio:.2f} | {'met' if ratio <= 0.6 else 'missed'} "
                      f"| {mg_total(one):.2f} / {mg_total(two):.2f} | {one['stages']['solve GAMG']['seconds']:.2f} / "
                      f"{two['stages']['solve GAMG']['seconds']:.2f} |")
-    return "\n".join(lines) + "\n"
+    return lines + [""]
+
+
+# How each stage of the distributed route scales to the cluster (peri_cg/studies/cost_model.py):
+# local work over owned + halo nodes, a global MUMPS factorization, or O(N) on every rank.
+KINDS = {"K0": "local", "selection": "replicated", "factor L0": "factorization", "solve MG": "local",
+         "solve GAMG": "local"}
+
+
+def model_tables(results: list[dict], dim: int) -> list[str]:
+    """The fits c N^p of every stage (1-rank runs) and the cost per rank at 1e8 DOFs on the cluster."""
+    serial = [r for r in results if r["ranks"] == 1]
+    if len(serial) < 2:
+        return []
+    stages = stages_of(dim)
+    t, m = fit(serial, stages, "seconds"), fit(serial, stages, "own_mb")
+    big = serial[-1]
+    n0 = big["dofs"]
+    c = CLUSTER
+    halo, patch_halo, mb, message = message_seconds(dim)
+    lines = [f"**{dim}D fits** (1 rank, {len(serial)} sizes): seconds = c N^p and the stage's own MB = c N^p; and the "
+             f"cost per rank at N = {c['N']:.0e} DOFs on {c['ranks']} ranks ({c['N'] / c['ranks']:.0f} DOFs per rank), "
+             f"scaled from the largest run ({n0} DOFs) by each stage's law: local stages over owned + halo nodes (halo "
+             f"{halo:.2f} of the owned nodes for the horizon, {patch_halo:.2f} for the patches; {mb:.2f} MB per rank "
+             f"per halo exchange, {message * 1e3:.3f} ms), the level-0 MUMPS factorization by nested dissection at "
+             f"parallel efficiencies {c['mumps_efficiency']} (time) and {c['mumps_memory_efficiency']} (memory), the "
+             "replicated stages whole on every rank.", "",
+             "| stage | kind | time p | time c | memory p | memory c | s per rank at 1e8 | GB per rank at 1e8 |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for name in stages:
+        kind = KINDS.get(name, "local")
+        seconds, gb = big["stages"][name]["seconds"], max(big["stages"][name]["own_mb"]) / 1024
+        s_rank, gb_rank = per_rank(kind, seconds, gb, n0, dim, patches=name.startswith("level"))
+        if name.startswith("solve"):
+            s_rank += 4 * big[name.split()[1].lower()]["iterations"] * message  # about 4 halo exchanges per iteration
+        lines.append(f"| {name} | {kind} | {t[name][0]:.2f} | {t[name][1]:.2e} | {m[name][0]:.2f} | {m[name][1]:.2e} | "
+                     f"{s_rank:.3g} | {gb_rank:.3g} |")
+    body_gb = c["N"] / dim * (dim + 2) * 8 / 2**30  # coordinates, volumes, material ids on every rank
+    lines.append(f"| body arrays | replicated | - | - | 1.00 | {(dim + 2) * 8 / dim / 2**20:.2e} | - | {body_gb:.3g} |")
+    return lines + [""]
 
 
 def write_between(path: str, text: str):
@@ -168,10 +232,11 @@ def write_between(path: str, text: str):
 
 def main():
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
-        worker(int(sys.argv[2]), sys.argv[3])
+        worker(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
         return
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[64, 128, 192])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[64, 128, 192], help="n of the 2D plates (2n x n nodes)")
+    parser.add_argument("--sizes3d", type=int, nargs="*", default=[], help="n of the 3D blocks (2n x n x n nodes)")
     parser.add_argument("--ranks", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--write", help="put the tables into this markdown file (between the markers)")
     parser.add_argument("--keep", help="keep the workers' JSON records in this folder")
@@ -183,13 +248,14 @@ def main():
     with tempfile.TemporaryDirectory() as scratch:
         folder = args.keep or scratch
         os.makedirs(folder, exist_ok=True)
-        for n in args.sizes:
-            for ranks in args.ranks:
-                t0 = time.perf_counter()
-                results.append(run(n, ranks, folder, not args.no_trim))
-                print(f"n={n} ranks={ranks}: {time.perf_counter() - t0:.1f} s, peak {peak(results[-1]):.0f} MB",
-                      flush=True)
-    flags = " --no-trim" if args.no_trim else ""
+        for dim, sizes in ((2, args.sizes), (3, args.sizes3d)):
+            for n in sizes:
+                for ranks in args.ranks:
+                    t0 = time.perf_counter()
+                    results.append(run(dim, n, ranks, folder, not args.no_trim))
+                    print(f"{dim}D n={n} ranks={ranks}: {time.perf_counter() - t0:.1f} s, peak {peak(results[-1]):.0f} MB",
+                          flush=True)
+    flags = (f" --sizes3d {' '.join(map(str, args.sizes3d))}" if args.sizes3d else "") + (" --no-trim" if args.no_trim else "")
     text = (f"Command: `.venv/bin/python scripts/distributed_scaling.py --sizes {' '.join(map(str, args.sizes))}{flags}`; "
             f"BLAS: {blas_kernel()}; {time.strftime('%Y-%m-%d')}; 2 shared cores.\n\n" + tables(results))
     print(text)

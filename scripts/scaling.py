@@ -35,6 +35,7 @@ import time
 
 import numpy as np
 
+from peri_cg.studies.cost_model import CLUSTER, FACTORIZATION_LAWS, fit, message_seconds, per_rank
 from peri_cg.studies.footprint import Stages, max_op, status
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -128,66 +129,32 @@ def peak(record: dict) -> float:
     return max(max(v["peak_mb"]) for v in record["stages"].values())
 
 
-def fit(records: list[dict], key: str) -> dict:
-    """Per stage: exponent p and constant c of key = c N^p (N DOFs), from the 1-rank runs."""
-    out = {}
-    for name in STAGES:
-        N = np.array([r["dofs"] for r in records], float)
-        y = np.array([max(r["stages"][name][key] if key == "seconds" else max(r["stages"][name][key]), 1e-4)
-                      for r in records])
-        p, logc = np.polyfit(np.log(N), np.log(y), 1)
-        out[name] = (float(p), float(np.exp(logc)))
-    return out
-
-
-# The cluster of the extrapolation and its assumptions (docs/scaling.md discusses them).
-CLUSTER = {"N": 1e8, "ranks": 1024, "bandwidth": 10e9, "latency": 2e-6, "mumps_efficiency": 0.1,
-           "mumps_memory_efficiency": 0.5, "halo": {2: 3, 3: 2}, "patch_halo": {2: 9, 3: 6}}
 REPLICATED = ["bonds", "K0 serial", "parts", "selection", "patches"]
 GLOBAL = ["factor L0", "factor Lm", "spectra"]    # MUMPS factorizations of a global matrix
-# Asymptotic (time, memory) exponents in N: linear for every stage of fixed stencil (fixed horizon,
-# patch radius and iteration count); nested dissection for the sparse factorizations (George 1973:
-# 2D N^1.5 flops and N log N fill, taken as N^1.1; 3D N^2 flops and N^4/3 fill).
-LAWS = {2: {"factor L0": (1.5, 1.1), "factor Lm": (1.5, 1.1), "spectra": (1.5, 1.1)},
-        3: {"factor L0": (2.0, 4 / 3), "factor Lm": (2.0, 4 / 3), "spectra": (2.0, 4 / 3)}}
-
-
-def halo_fraction(n_local_nodes: float, dim: int, width: float) -> float:
-    """Ghost nodes over owned nodes of a square / cube subdomain of n nodes, halo `width` nodes."""
-    side = n_local_nodes ** (1.0 / dim)
-    return ((side + 2 * width) ** dim - side**dim) / side**dim
 
 
 def cluster_model(serial: list[dict], dim: int) -> list[str]:
-    """Per rank at N DOFs on `ranks` ranks, scaled from the largest 1-rank run by the asymptotic laws:
-    today (the replicated stages whole on every rank) and with every stage distributed (local work
-    over owned + halo nodes; MUMPS at a parallel efficiency e)."""
+    """Per rank at N DOFs on `ranks` ranks, scaled from the largest 1-rank run by the asymptotic laws
+    (peri_cg/studies/cost_model.py): today (the replicated stages whole on every rank) and with every
+    stage distributed (local work over owned + halo nodes; MUMPS at a parallel efficiency e)."""
     c, big = CLUSTER, serial[-1]
     N, p, n0 = c["N"], c["ranks"], big["dofs"]
-    nodes = N / dim / p
-    halo, patch_halo = halo_fraction(nodes, dim, c["halo"][dim]), halo_fraction(nodes, dim, c["patch_halo"][dim])
-    ghost_bytes = halo * nodes * dim * 8
-    message = ghost_bytes / c["bandwidth"] + 3**dim * c["latency"]
+    halo, patch_halo, mb, message = message_seconds(dim)
     lines = [f"**{dim}D on {p} ranks, N = {N:.0e} DOFs** ({N / p:.0f} DOFs per rank; halo {halo:.2f} of the owned "
-             f"nodes for the horizon, {patch_halo:.2f} for the patches; {ghost_bytes / 1e6:.2f} MB per rank per "
+             f"nodes for the horizon, {patch_halo:.2f} for the patches; {mb:.2f} MB per rank per "
              f"mat-vec: {message * 1e3:.3f} ms at {c['bandwidth'] / 1e9:.0f} GB/s and {c['latency'] * 1e6:.0f} us "
              f"per neighbour), scaled from {n0} DOFs", "",
              "| stage | law (time, memory) | today: s per rank | today: GB per rank | distributed: s per rank | "
              "distributed: GB per rank |", "|---|---|---:|---:|---:|---:|"]
     for name in STAGES:
-        qt, qm = LAWS[dim].get(name, (1.0, 1.0))
+        qt, qm = FACTORIZATION_LAWS[dim] if name in GLOBAL else (1.0, 1.0)
         t0, m0 = big["stages"][name]["seconds"], max(big["stages"][name]["own_mb"]) / 1024
         if name == "solve MG":  # its PCMG set-up (PtAP, coarse factorization) is in those two rows
             t0 = max(t0 - big["stages"]["PtAP"]["seconds"] - big["stages"]["factor Lm"]["seconds"], 0.1 * t0)
-        whole_t, whole_m = t0 * (N / n0) ** qt, m0 * (N / n0) ** qm
-        if name in GLOBAL:
-            dist_t, dist_m = whole_t / (c["mumps_efficiency"] * p), whole_m / (c["mumps_memory_efficiency"] * p)
-        else:
-            extra = 1 + (patch_halo if name == "patches" else halo)
-            dist_t, dist_m = t0 * (N / p / n0) ** qt * extra, m0 * (N / p / n0) ** qm * extra
+        dist_t, dist_m = per_rank("factorization" if name in GLOBAL else "local", t0, m0, n0, dim, name == "patches")
         if name == "solve MG":
             dist_t += 4 * big["iterations"] * message  # about 4 halo exchanges per CG iteration
-        today_t, today_m = (whole_t, whole_m) if name in REPLICATED else (dist_t, dist_m)
+        today_t, today_m = per_rank("replicated", t0, m0, n0, dim) if name in REPLICATED else (dist_t, dist_m)
         lines.append(f"| {name} | N^{qt:.2g}, N^{qm:.2g} | {today_t:.3g} | {today_m:.3g} | {dist_t:.3g} | {dist_m:.3g} |")
     return lines + [""]
 
@@ -208,7 +175,7 @@ def tables(results: list[dict]) -> str:
             lines.append("")
         serial = [r for r in results if r["dim"] == dim and r["ranks"] == 1]
         if len(serial) >= 2:
-            t, m = fit(serial, "seconds"), fit(serial, "own_mb")
+            t, m = fit(serial, STAGES, "seconds"), fit(serial, STAGES, "own_mb")
             lines += [f"**{dim}D fits (1 rank)**: seconds = c N^p and the stage's own peak MB = c N^p; extrapolated to N = 1e8 DOFs on one "
                       "rank (what the replicated stages would cost on every rank)", "",
                       "| stage | time p | time c | s at 1e8 | memory p | memory c | GB at 1e8 |", "|---|---:|---:|---:|---:|---:|---:|"]

@@ -117,3 +117,45 @@ def test_dofs_without_stiffness_are_refused_before_petsc():
     # With every transverse component prescribed the problem is regular (and solved in place).
     held = Problem([Displacement("y", np.arange(3), [None, 0.0])] + ends, body.volumes, 2, body.points)
     assert np.allclose(solve(h[0], held, world()).u[:, 0], [0.0, 5e-4, 1e-3])
+
+
+def test_a_short_mumps_workspace_is_retried_with_more(plate, monkeypatch):
+    """INFOG(1) = -9 (MUMPS's workspace estimate fell short, seen on 3 oversubscribed ranks) makes
+    the solve factor again with ICNTL(14) = 100: the same solution as a first-time success. The
+    failure is simulated on the first factorization (it cannot be forced reliably)."""
+    from peri_cg.solvers import problem as module
+
+    h, prob = plate
+    want = solve(h[0], prob, world())
+    attempts, workspaces = [], []
+    real_configure, real_factor = module._configure, module._factor
+
+    class Recorder:  # the MUMPS factor, with INFOG(1) = -9 on the first attempt
+        def __init__(self, factor):
+            self.factor = factor
+
+        def setMumpsIcntl(self, key, value):
+            workspaces.append((key, value))
+            self.factor.setMumpsIcntl(key, value)
+
+        def getMumpsInfog(self, key):
+            return -9 if key == 1 and len(attempts) == 1 else self.factor.getMumpsInfog(key)
+
+        def __getattr__(self, name):
+            return getattr(self.factor, name)
+
+    def configure(*args):
+        factor = real_configure(*args)
+        return None if factor is None else Recorder(factor)
+
+    def factor(ksp, recorder, index, prefix):
+        attempts.append(index)
+        if len(attempts) == 1:
+            raise SolverError("level 0: simulated: MUMPS workspace too small")
+        real_factor(ksp, recorder.factor, index, prefix)
+
+    monkeypatch.setattr(module, "_configure", configure)
+    monkeypatch.setattr(module, "_factor", factor)
+    got = solve(h[0], prob, world())
+    assert attempts == [0, 0] and workspaces == [(14, 100)]
+    assert np.abs(got.u - want.u).max() <= 1e-14 * np.abs(want.u).max()
