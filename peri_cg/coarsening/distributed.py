@@ -14,7 +14,8 @@ rank
    that own them, where they are added (`petsc.matrix_from_triplets`).
 
 P is an MPIAIJ (rows: the level-0 node ranges, columns: the level-m node ranges), and
-K^m = P^T K^0 P is PETSc's MatPtAP. Node selection, volumes and masses are computed on every rank
+K^m = P^T (K^0 P) is two PETSc products (MatMatMult, MatTransposeMatMult: faster than MatPtAP
+here, and K^0 P is the certificate's residual too). Node selection, volumes and masses are computed on every rank
 from the replicated coordinates (O(N) numbers, deterministic: the same on every rank). The
 certified error bound of localized.py is evaluated distributed: ||R||_2 <= min(||R||_F,
 sqrt(||R||_1 ||R||_inf)) of R = (K^0 P)_f, lambda_min(K_ff) by shift and invert and proved by
@@ -156,13 +157,19 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
     P = petsc.matrix_from_triplets(local.global_dofs(ghost.row + owned, dof), ghost.col, ghost.data,
                                    (body.n_nodes * dof, len(nodes) * dof), dof, comm, owned=P0[:owned] + Q[:owned])
     del Q, P0, ghost
-    K = _symmetric_copy(K0.PtAP(P))
+    # K^m = P^T (K^0 P): the product K^0 P is the certificate's residual too, and this pair took
+    # 0.41-0.52 s against MatPtAP's 0.78-1.0 s on a 9k-DOF plate (the same entries, measured).
+    KP = K0.matMult(P)
+    try:
+        K = _symmetric_copy(P.transposeMatMult(KP))
+        stats = {"radius": radius, "group": group, "patch_seconds": time.perf_counter() - t0,
+                 "ghost_nodes": int(comm.tompi4py().allreduce(len(local.nodes) - local.n_owned)),
+                 "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
+        if certify:
+            stats.update(level_bound(K0, KP, K, nodes, dof, comm))
+    finally:
+        KP.destroy()
     release_freed_memory()
-    stats = {"radius": radius, "group": group, "patch_seconds": time.perf_counter() - t0,
-             "ghost_nodes": int(comm.tompi4py().allreduce(len(local.nodes) - local.n_owned)),
-             "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
-    if certify:
-        stats.update(level_bound(K0, P, K, nodes, dof, comm))
     return P, K, stats
 
 
@@ -194,19 +201,19 @@ def release_freed_memory() -> None:
         pass
 
 
-def level_bound(K0, P, K, nodes: np.ndarray, dof: int, comm) -> dict:
-    """The certified relative error bound of localized.py (Builder.bounds), distributed."""
+def level_bound(K0, KP, K, nodes: np.ndarray, dof: int, comm) -> dict:
+    """The certified relative error bound of localized.py (Builder.bounds), distributed, from
+    K^0, the product K^0 P (its rows at the kept DOFs are zeroed here: R = (K^0 P)_f) and K^m."""
     from petsc4py import PETSc
 
     n0 = K0.getSize()[0]
     kept = np.zeros(n0, dtype=bool)
     kept[(dof * np.asarray(nodes)[:, None] + np.arange(dof)).ravel()] = True
     first, stop = K0.getOwnershipRange()
-    KP = K0.matMult(P)
-    with petsc.destroying(KP, K0.createVecLeft()) as (R, free):
+    with petsc.destroying(K0.createVecLeft()) as free:
         free.setArray((~kept[first:stop]).astype(float))
-        R.diagonalScale(L=free)
-        norm_R = norm_upper_mat(R)
+        KP.diagonalScale(L=free)
+        norm_R = norm_upper_mat(KP)
     owned_free = np.flatnonzero(~kept[first:stop]).astype(PETSc.IntType) + first
     index_set = PETSc.IS().createGeneral(owned_free, comm=comm)
     with petsc.destroying(index_set, K0.createSubMatrix(index_set, index_set)) as (_, K_ff):

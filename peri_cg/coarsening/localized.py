@@ -184,6 +184,10 @@ class Builder:
         self.is_free = is_free
         self.free = np.flatnonzero(is_free)
         self.HP0 = sp.csr_matrix(parts.H @ P0)
+        for A in (self.K, self.HP0, parts.H):  # no duplicate entries: `_gather_rows` writes each once
+            if sp.issparse(A):
+                A.sum_duplicates()
+        self._position = np.full(K.shape[0], -1, dtype=np.int64)  # scratch of `_block`, all -1 between uses
         self.seconds = 0.0
         self.factors = PatchFactors()
         self._lambda_min = None
@@ -235,23 +239,37 @@ class Builder:
         return Q
 
     def _corrector(self, rows: np.ndarray, patch_nodes: np.ndarray):
-        """-(K_ff on the patch)^-1 (K_G P_0)_f for the terms `rows` of one group G, as COO parts."""
-        H = self.parts.H[rows]
-        M = self.HP0[rows]
-        touched = np.unique(H.indices)
-        columns = np.unique(M.indices)
-        free_touched = touched[self.is_free[touched]]
+        """-(K_ff on the patch)^-1 (K_G P_0)_f for the terms `rows` of one group G, as COO parts.
+        The small blocks are gathered with numpy (`_gather_rows`, `_block`): scipy's fancy
+        indexing cost about 1 ms a call, 55 % of a level's build at radius 1 (measured)."""
+        touched, H_d = _gather_rows(self.parts.H, rows)
+        columns, M_d = _gather_rows(self.HP0, rows)
+        free = self.is_free[touched]
+        free_touched = touched[free]
         if len(free_touched) == 0 or len(columns) == 0:
             return free_touched, columns, np.zeros((len(free_touched), len(columns)))
         # (K_G P_0) on the free DOFs it touches: small dense products.
-        H_d = H[:, free_touched].toarray()
-        B = H_d.T @ (self.parts.s[rows, None] * M[:, columns].toarray())
+        B = H_d[:, free].T @ (self.parts.s[rows, None] * M_d)
         nodes = np.union1d(patch_nodes, touched // self.dof)
         dofs = (self.dof * nodes[:, None] + np.arange(self.dof)).ravel()
         patch = dofs[self.is_free[dofs]]
         rhs = np.zeros((len(patch), len(columns)))
         rhs[np.searchsorted(patch, free_touched)] = -B
-        return patch, columns, self.factors.solve(self.K[patch][:, patch], rhs)
+        block = self._block(patch) if len(patch) <= DENSE_PATCH else self.K[patch][:, patch]
+        return patch, columns, self.factors.solve(block, rhs)
+
+    def _block(self, dofs: np.ndarray) -> np.ndarray:
+        """K[dofs][:, dofs] as a dense array (dofs increasing)."""
+        position = self._position
+        position[dofs] = np.arange(len(dofs))
+        try:
+            row, col, values = _row_entries(self.K, dofs)
+            inside = position[col] >= 0
+            out = np.zeros((len(dofs), len(dofs)))
+            out[row[inside], position[col[inside]]] = values[inside]
+        finally:
+            position[dofs] = -1
+        return out
 
     def lambda_min(self) -> float:
         """Certified lower bound of lambda_min(K_ff), computed once per level (it does not depend on P)."""
@@ -373,20 +391,45 @@ class PatchFactors:
         return factor(rhs)
 
     @staticmethod
-    def _key(A: sp.csr_matrix):
+    def _key(A):
+        """The block's size, pattern and values to 10 digits of its largest (a dense block: its
+        values, zeros included, which carry its pattern)."""
+        if not sp.issparse(A):
+            scale = np.abs(A).max()
+            values = (np.round(A / scale, 10) if scale > 0 else A) + 0.0  # + 0.0: no -0.0
+            return (A.shape[0], hash(values.tobytes()))
         A.sort_indices()
         scale = np.abs(A.data).max()
         values = np.round(A.data / scale, 10) if scale > 0 else A.data
         return (A.shape[0], hash(A.indptr.tobytes()), hash(A.indices.tobytes()), hash(values.tobytes()))
 
 
-def _factor(A: sp.csr_matrix):
+def _row_entries(A: sp.csr_matrix, rows: np.ndarray):
+    """(position in `rows`, column, value) of every stored entry of the rows `rows` of CSR A."""
+    starts = A.indptr[rows]
+    counts = A.indptr[rows + 1] - starts
+    first = np.cumsum(counts) - counts
+    index = np.arange(counts.sum()) - np.repeat(first - starts, counts)
+    return np.repeat(np.arange(len(rows)), counts), A.indices[index], A.data[index]
+
+
+def _gather_rows(A: sp.csr_matrix, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the columns the rows touch, increasing; A[rows][:, those columns] dense)."""
+    row, col, values = _row_entries(A, rows)
+    columns, position = np.unique(col, return_inverse=True)
+    out = np.zeros((len(rows), len(columns)))
+    out[row, position] = values
+    return columns, out
+
+
+def _factor(A):
     """(solver x = A^-1 b, its bytes) for the SPD patch block A (a principal block of K_ff: SPD
-    whenever K_ff is)."""
-    if A.shape[0] <= DENSE_PATCH:
+    whenever K_ff is): dense (ndarray, or sparse up to DENSE_PATCH rows) by LAPACK Cholesky, else
+    sparse LU."""
+    if not sp.issparse(A) or A.shape[0] <= DENSE_PATCH:
         import scipy.linalg as la
 
-        cho = la.cho_factor(A.toarray(), lower=True, check_finite=False)
+        cho = la.cho_factor(A.toarray() if sp.issparse(A) else A, lower=True, check_finite=False)
         return (lambda rhs: la.cho_solve(cho, rhs, check_finite=False)), A.shape[0] ** 2 * 8
     lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
     return lu.solve, 12 * (lu.L.nnz + lu.U.nnz)
