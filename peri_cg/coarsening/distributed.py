@@ -159,29 +159,34 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
     del Q, P0, ghost
     # K^m = P^T (K^0 P): the product K^0 P is the certificate's residual too, and this pair took
     # 0.41-0.52 s against MatPtAP's 0.78-1.0 s on a 9k-DOF plate (the same entries, measured).
+    # K^0 P is freed before the symmetric copy: the copy's three K^m-sized Mats are the peak.
     KP = K0.matMult(P)
     try:
-        K = _symmetric_copy(P.transposeMatMult(KP))
-        stats = {"radius": radius, "group": group, "patch_seconds": time.perf_counter() - t0,
-                 "ghost_nodes": int(comm.tompi4py().allreduce(len(local.nodes) - local.n_owned)),
-                 "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
-        if certify:
-            stats.update(level_bound(K0, KP, K, nodes, dof, comm))
+        K = P.transposeMatMult(KP)
+        norm_R = residual_norm(KP, nodes, dof) if certify else None
     finally:
         KP.destroy()
+    K = _symmetric_copy(K)
     release_freed_memory()
+    stats = {"radius": radius, "group": group, "patch_seconds": time.perf_counter() - t0,
+             "ghost_nodes": int(comm.tompi4py().allreduce(len(local.nodes) - local.n_owned)),
+             "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
+    if certify:
+        stats.update(level_bound(K0, norm_R, K, nodes, dof, comm))
     return P, K, stats
 
 
 def _symmetric_copy(K):
-    """(K + K^T) / 2 as a new Mat, K destroyed: PtAP is symmetric only to round-off, and on several
-    ranks its result keeps the product's intermediate data for reuse (P^T and K P: 300 MB per rank
-    on a 147k-DOF plate, measured), which a level that is built once does not need."""
+    """(K + K^T) / 2 as a new Mat, K destroyed: a product P^T A P is symmetric only to round-off,
+    and on several ranks it keeps the product's intermediate data for reuse (P^T and K P: 300 MB
+    per rank on a 147k-DOF plate, measured), which a level that is built once does not need. The
+    sum is formed in the transpose (a new Mat without those data), in place: K's pattern is
+    symmetric, so it is a subset of K^T's, and the subset rule of MatAXPY stays correct if not."""
     from petsc4py import PETSc
 
-    with petsc.destroying(K, K.transpose(PETSc.Mat())) as (_, Kt):  # with out=: 3.18 transposes in place otherwise
-        S = Kt.duplicate(copy=True)
-        S.axpy(1.0, K)
+    S = K.transpose(PETSc.Mat())  # with out=: 3.18 transposes in place otherwise
+    with petsc.destroying(K):
+        S.axpy(1.0, K, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
     S.scale(0.5)
     return S
 
@@ -201,19 +206,30 @@ def release_freed_memory() -> None:
         pass
 
 
-def level_bound(K0, KP, K, nodes: np.ndarray, dof: int, comm) -> dict:
-    """The certified relative error bound of localized.py (Builder.bounds), distributed, from
-    K^0, the product K^0 P (its rows at the kept DOFs are zeroed here: R = (K^0 P)_f) and K^m."""
-    from petsc4py import PETSc
-
-    n0 = K0.getSize()[0]
-    kept = np.zeros(n0, dtype=bool)
+def _kept_mask(n: int, nodes: np.ndarray, dof: int) -> np.ndarray:
+    kept = np.zeros(n, dtype=bool)
     kept[(dof * np.asarray(nodes)[:, None] + np.arange(dof)).ravel()] = True
-    first, stop = K0.getOwnershipRange()
-    with petsc.destroying(K0.createVecLeft()) as free:
+    return kept
+
+
+def residual_norm(KP, nodes: np.ndarray, dof: int) -> float:
+    """The upper bound of ||R||_2 of the certificate, R = (K^0 P)_f: the rows of K^0 P at the
+    excluded DOFs (those at the kept DOFs are zeroed in KP)."""
+    first, stop = KP.getOwnershipRange()
+    kept = _kept_mask(KP.getSize()[0], nodes, dof)
+    with petsc.destroying(KP.createVecLeft()) as free:
         free.setArray((~kept[first:stop]).astype(float))
         KP.diagonalScale(L=free)
-        norm_R = norm_upper_mat(KP)
+    return norm_upper_mat(KP)
+
+
+def level_bound(K0, norm_R: float, K, nodes: np.ndarray, dof: int, comm) -> dict:
+    """The certified relative error bound of localized.py (Builder.bounds), distributed, from the
+    residual's norm bound (`residual_norm`), K_ff of K^0 and K^m."""
+    from petsc4py import PETSc
+
+    first, stop = K0.getOwnershipRange()
+    kept = _kept_mask(K0.getSize()[0], nodes, dof)
     owned_free = np.flatnonzero(~kept[first:stop]).astype(PETSc.IntType) + first
     index_set = PETSc.IS().createGeneral(owned_free, comm=comm)
     with petsc.destroying(index_set, K0.createSubMatrix(index_set, index_set)) as (_, K_ff):

@@ -16,12 +16,13 @@ from peri_cg.app.stages.base import Context
 def run_model(context: Context) -> None:
     """This rank's local model at the stencil's reach (kept for the assemble stage), the number of
     bonds of the body and the pieces, from the local bond graphs."""
+    from peri_cg.linalg import petsc
     from peri_cg.model import partition
 
     model, comm = context.model, context.comm
     context.disc = disc = model.discretization()
     local = context.local = disc.local(comm, disc.stencil())
-    first, stop = local.nodes[0], local.nodes[0] + local.n_owned
+    first, stop = petsc.node_range(model.body.n_nodes, comm)
     lower = local.nodes[local.bonds.pairs].min(axis=1)  # each bond counted by the rank owning its lower node
     context.n_bonds = int(comm.tompi4py().allreduce(int(np.count_nonzero((lower >= first) & (lower < stop)))))
     _, context.pieces = partition.components(local, model.body.n_nodes, comm)
