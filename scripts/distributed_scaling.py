@@ -241,14 +241,26 @@ def main():
     parser.add_argument("--write", help="put the tables into this markdown file (between the markers)")
     parser.add_argument("--keep", help="keep the workers' JSON records in this folder")
     parser.add_argument("--no-trim", action="store_true", help="do not give freed heap memory back between stages")
+    parser.add_argument("--render", nargs="+", metavar="FOLDER",
+                        help="no runs: the tables from the records kept (--keep) in these folders")
     args = parser.parse_args()
     from peri_cg.app.environment import blas_kernel
 
     results = []
+    if args.render:
+        import glob
+
+        files = sorted(f for folder in args.render for f in glob.glob(os.path.join(folder, "distributed_*d_*.json")))
+        for f in files:
+            with open(f) as handle:
+                results.append(json.load(handle))
+        results.sort(key=lambda r: (r["dim"], r["dofs"], r["ranks"]))
+        args.sizes = sorted({r["n"] for r in results if r["dim"] == 2})
+        args.sizes3d = sorted({r["n"] for r in results if r["dim"] == 3})
     with tempfile.TemporaryDirectory() as scratch:
         folder = args.keep or scratch
         os.makedirs(folder, exist_ok=True)
-        for dim, sizes in ((2, args.sizes), (3, args.sizes3d)):
+        for dim, sizes in () if args.render else ((2, args.sizes), (3, args.sizes3d)):
             for n in sizes:
                 for ranks in args.ranks:
                     t0 = time.perf_counter()

@@ -251,3 +251,20 @@ def test_the_distributed_implicit_level_is_the_exact_schur_complement(PETSc, nam
         refined = dist.prolong(want.u.ravel(), 1)
         assert np.abs(refined - exact.refine(want.u, 1).ravel()).max() <= 1e-8 * np.abs(want.u).max()
         assert 0 < level.stats["error_bound"] < 1e-6
+
+
+def test_the_symmetric_copy_of_a_level_takes_entries_outside_the_transposed_pattern(PETSc):
+    """(K + K^T) / 2 of a Mat whose stored pattern is not symmetric (products on several ranks
+    stored a few entries whose transposes they did not, 3D on 2 ranks): equal to the dense sum."""
+    import scipy.sparse as sp
+
+    from peri_cg.coarsening.distributed import _symmetric_copy
+
+    n = 12
+    rng = np.random.default_rng(3)
+    dense = np.triu(rng.standard_normal((n, n)))  # entries above the diagonal only: not symmetric
+    dense[np.abs(dense) < 0.5] = 0.0
+    first, stop = petsc.node_range(n, PETSc.COMM_WORLD)
+    K = petsc.matrix_from_rows(sp.csr_matrix(dense[first:stop]), n, 1, PETSc.COMM_WORLD)
+    with petsc.destroying(_symmetric_copy(K)) as S:
+        assert np.abs(petsc.gather_matrix(S).toarray() - 0.5 * (dense + dense.T)).max() <= 1e-15

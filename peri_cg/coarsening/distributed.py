@@ -180,11 +180,13 @@ def _symmetric_copy(K):
     """(K + K^T) / 2 as a new Mat, K destroyed: a product P^T A P is symmetric only to round-off,
     and on several ranks it keeps the product's intermediate data for reuse (P^T and K P: 300 MB
     per rank on a 147k-DOF plate, measured), which a level that is built once does not need. The
-    sum is formed in the transpose (a new Mat without those data), in place: K's pattern is
-    symmetric, so it is a subset of K^T's, and the subset rule of MatAXPY stays correct if not."""
+    sum is formed in the transpose (a new Mat without those data), in place where K's stored
+    pattern lies in K^T's (it is symmetric in exact arithmetic; on 2 ranks in 3D a few stored
+    entries of the product were not, measured), with the entries outside it inserted."""
     from petsc4py import PETSc
 
     S = K.transpose(PETSc.Mat())  # with out=: 3.18 transposes in place otherwise
+    S.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
     with petsc.destroying(K):
         S.axpy(1.0, K, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
     S.scale(0.5)
