@@ -58,7 +58,8 @@ def worker(dim: int, n: int, out: str):
     from petsc4py import PETSc
 
     import peri_cg as pc
-    from peri_cg.coarsening.distributed import Discretization, DistributedLocalized, hierarchy_on, release_freed_memory
+    from peri_cg.coarsening.distributed import Discretization, release_freed_memory
+    from peri_cg.coarsening.distributed_hierarchy import DistributedLocalized, hierarchy_on
     from peri_cg.linalg import petsc as pp
     from peri_cg.model import partition
     from peri_cg.solvers.multigrid import krylov_solve, solve_multigrid_distributed

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import peri_cg as pc
-from peri_cg.coarsening.distributed import Discretization, coarsen_distributed
+from peri_cg.coarsening.distributed import Discretization
+from peri_cg.coarsening.distributed_hierarchy import coarsen_distributed
 from peri_cg.coarsening.hierarchy import coarsen
 from peri_cg.linalg import petsc
 from peri_cg.model.assembly import stiffness_parts
@@ -130,7 +131,7 @@ def test_solutions_and_end_forces_equal_the_serial_ones(PETSc, name):
 def test_no_rank_holds_all_of_the_level_zero_model(PETSc):
     """On several ranks each local model is a part of the body (ghosts included) and K^0's rows
     are split; serially the local model is the body."""
-    from peri_cg.coarsening.distributed import level0
+    from peri_cg.coarsening.distributed_hierarchy import level0
 
     body = pc.grid((8.0, 2.0), H)
     disc = Discretization(body, 3.015 * H, pc.BondBased(youngs_modulus=1.0))
@@ -226,7 +227,7 @@ def test_the_distributed_implicit_level_is_the_exact_schur_complement(PETSc, nam
     """The matrix-free exact level on a distributed K^0 (inner CG across the ranks): its products
     equal the dense Schur complement's, and its solve and end forces the exact serial level's,
     to the inner tolerance; its transfer is the exact S."""
-    from peri_cg.coarsening.distributed import DistributedImplicit, hierarchy_on, level0
+    from peri_cg.coarsening.distributed_hierarchy import DistributedImplicit, hierarchy_on, level0
 
     disc, keep = _setup(name)
     body = disc.body
@@ -253,12 +254,12 @@ def test_the_distributed_implicit_level_is_the_exact_schur_complement(PETSc, nam
         assert 0 < level.stats["error_bound"] < 1e-6
 
 
-def test_the_symmetric_copy_of_a_level_takes_entries_outside_the_transposed_pattern(PETSc):
+def test_thesymmetric_copy_of_a_level_takes_entries_outside_the_transposed_pattern(PETSc):
     """(K + K^T) / 2 of a Mat whose stored pattern is not symmetric (products on several ranks
     stored a few entries whose transposes they did not, 3D on 2 ranks): equal to the dense sum."""
     import scipy.sparse as sp
 
-    from peri_cg.coarsening.distributed import _symmetric_copy
+    from peri_cg.coarsening.distributed import symmetric_copy
 
     n = 12
     rng = np.random.default_rng(3)
@@ -266,5 +267,5 @@ def test_the_symmetric_copy_of_a_level_takes_entries_outside_the_transposed_patt
     dense[np.abs(dense) < 0.5] = 0.0
     first, stop = petsc.node_range(n, PETSc.COMM_WORLD)
     K = petsc.matrix_from_rows(sp.csr_matrix(dense[first:stop]), n, 1, PETSc.COMM_WORLD)
-    with petsc.destroying(_symmetric_copy(K)) as S:
+    with petsc.destroying(symmetric_copy(K)) as S:
         assert np.abs(petsc.gather_matrix(S).toarray() - 0.5 * (dense + dense.T)).max() <= 1e-15

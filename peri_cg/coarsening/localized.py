@@ -44,12 +44,13 @@ import time
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from peri_cg.coarsening.base import Coarsener, LevelBuild
 from peri_cg.coarsening.interpolation import first_guess
+from peri_cg.coarsening.patches import (BATCH_ENTRIES, DENSE_PATCH, PatchFactors, assemble_triplets, cell_keys,
+                                        gather_rows, row_entries)
 from peri_cg.errors import InputError
 from peri_cg.linalg.bounds import certified_lambda_min, largest_eigenvalue, norm_upper
 from peri_cg.linalg.operator import LevelOperator, SparseOperator, as_operator
@@ -184,7 +185,7 @@ class Builder:
         self.is_free = is_free
         self.free = np.flatnonzero(is_free)
         self.HP0 = sp.csr_matrix(parts.H @ P0)
-        for A in (self.K, self.HP0, parts.H):  # no duplicate entries: `_gather_rows` writes each once
+        for A in (self.K, self.HP0, parts.H):  # no duplicate entries: `gather_rows` writes each once
             if sp.issparse(A):
                 A.sum_duplicates()
         self._position = np.full(K.shape[0], -1, dtype=np.int64)  # scratch of `_block`, all -1 between uses
@@ -214,7 +215,7 @@ class Builder:
             return sp.csr_matrix(self.P0.shape)
         group = group or max(1, radius // 2)
         size = self.cell * group
-        key = _cell_keys(np.floor((self.parts.centres - self.origin) / size).astype(np.int64))
+        key = cell_keys(np.floor((self.parts.centres - self.origin) / size).astype(np.int64))
         order = np.argsort(key, kind="stable")
         starts = np.flatnonzero(np.r_[True, key[order][1:] != key[order][:-1]])
         stops = np.r_[starts[1:], len(order)]
@@ -233,17 +234,17 @@ class Builder:
                 batch.append(self._corrector(order[a:b], np.asarray(patches[g], dtype=np.int64)))
                 entries += batch[-1][2].size
                 if entries >= BATCH_ENTRIES or g == len(starts) - 1:  # bounded memory of the triplets
-                    Q = Q + _assemble(batch, self.P0.shape)
+                    Q = Q + assemble_triplets(batch, self.P0.shape)
                     batch, entries = [], 0
         self.seconds = time.perf_counter() - t0
         return Q
 
     def _corrector(self, rows: np.ndarray, patch_nodes: np.ndarray):
         """-(K_ff on the patch)^-1 (K_G P_0)_f for the terms `rows` of one group G, as COO parts.
-        The small blocks are gathered with numpy (`_gather_rows`, `_block`): scipy's fancy
+        The small blocks are gathered with numpy (`gather_rows`, `_block`): scipy's fancy
         indexing cost about 1 ms a call, 55 % of a level's build at radius 1 (measured)."""
-        touched, H_d = _gather_rows(self.parts.H, rows)
-        columns, M_d = _gather_rows(self.HP0, rows)
+        touched, H_d = gather_rows(self.parts.H, rows)
+        columns, M_d = gather_rows(self.HP0, rows)
         free = self.is_free[touched]
         free_touched = touched[free]
         if len(free_touched) == 0 or len(columns) == 0:
@@ -263,7 +264,7 @@ class Builder:
         position = self._position
         position[dofs] = np.arange(len(dofs))
         try:
-            row, col, values = _row_entries(self.K, dofs)
+            row, col, values = row_entries(self.K, dofs)
             inside = position[col] >= 0
             out = np.zeros((len(dofs), len(dofs)))
             out[row[inside], position[col[inside]]] = values[inside]
@@ -355,94 +356,3 @@ class LocalizedTransfer:
     def cache_arrays(self) -> dict:
         return {"P_data": self.P.data, "P_indices": self.P.indices, "P_indptr": self.P.indptr,
                 "P_shape": np.asarray(self.P.shape, dtype=np.int64)}
-
-
-DENSE_PATCH = 1500  # patches up to this many DOFs are solved by dense Cholesky (LAPACK), larger by SuperLU
-BATCH_ENTRIES = 250_000  # corrector entries gathered (as COO triplets, 24 bytes each) before they are summed (6 MB: a fixed cost per rank)
-CACHE_BYTES = 2**29  # factorizations kept for reuse (patches with the same matrix: translated interiors)
-
-
-class PatchFactors:
-    """Factorizations of patch blocks, reused for every patch with the same matrix.
-
-    On a lattice, the interior patches of a level are translates of one another and their blocks of
-    K_ff agree to round-off; the key is the block's structure and its values rounded to 10
-    significant digits, so a translate reuses the factorization (a change of 1e-10 relative in
-    the patch matrix changes a corrector by as much, and the certified bound is computed afterwards
-    from the actual P). A patch that covers the whole body is factored once for all its groups.
-    """
-
-    def __init__(self):
-        self.factors: dict = {}
-        self.bytes = 0
-        self.hits = self.misses = 0
-
-    def solve(self, A: sp.csr_matrix, rhs: np.ndarray) -> np.ndarray:
-        key = self._key(A)
-        factor = self.factors.get(key)
-        if factor is None:
-            self.misses += 1
-            factor, size = _factor(A)
-            if self.bytes + size <= CACHE_BYTES:
-                self.factors[key] = factor
-                self.bytes += size
-        else:
-            self.hits += 1
-        return factor(rhs)
-
-    @staticmethod
-    def _key(A):
-        """The block's size, pattern and values to 10 digits of its largest (a dense block: its
-        values, zeros included, which carry its pattern)."""
-        if not sp.issparse(A):
-            scale = np.abs(A).max()
-            values = (np.round(A / scale, 10) if scale > 0 else A) + 0.0  # + 0.0: no -0.0
-            return (A.shape[0], hash(values.tobytes()))
-        A.sort_indices()
-        scale = np.abs(A.data).max()
-        values = np.round(A.data / scale, 10) if scale > 0 else A.data
-        return (A.shape[0], hash(A.indptr.tobytes()), hash(A.indices.tobytes()), hash(values.tobytes()))
-
-
-def _row_entries(A: sp.csr_matrix, rows: np.ndarray):
-    """(position in `rows`, column, value) of every stored entry of the rows `rows` of CSR A."""
-    starts = A.indptr[rows]
-    counts = A.indptr[rows + 1] - starts
-    first = np.cumsum(counts) - counts
-    index = np.arange(counts.sum()) - np.repeat(first - starts, counts)
-    return np.repeat(np.arange(len(rows)), counts), A.indices[index], A.data[index]
-
-
-def _gather_rows(A: sp.csr_matrix, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(the columns the rows touch, increasing; A[rows][:, those columns] dense)."""
-    row, col, values = _row_entries(A, rows)
-    columns, position = np.unique(col, return_inverse=True)
-    out = np.zeros((len(rows), len(columns)))
-    out[row, position] = values
-    return columns, out
-
-
-def _factor(A):
-    """(solver x = A^-1 b, its bytes) for the SPD patch block A (a principal block of K_ff: SPD
-    whenever K_ff is): dense (ndarray, or sparse up to DENSE_PATCH rows) by LAPACK Cholesky, else
-    sparse LU."""
-    if not sp.issparse(A) or A.shape[0] <= DENSE_PATCH:
-        import scipy.linalg as la
-
-        cho = la.cho_factor(A.toarray() if sp.issparse(A) else A, lower=True, check_finite=False)
-        return (lambda rhs: la.cho_solve(cho, rhs, check_finite=False)), A.shape[0] ** 2 * 8
-    lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
-    return lu.solve, 12 * (lu.L.nnz + lu.U.nnz)
-
-
-def _cell_keys(index: np.ndarray) -> np.ndarray:
-    index = index - index.min(axis=0)
-    dims = index.max(axis=0) + 1
-    return np.ravel_multi_index(index.T, dims)
-
-
-def _assemble(batch, shape) -> sp.csr_matrix:
-    rows = np.concatenate([np.repeat(p, len(c)) for p, c, _ in batch])
-    cols = np.concatenate([np.tile(c, len(p)) for p, c, _ in batch])
-    vals = np.concatenate([Y.ravel() for _, _, Y in batch])
-    return sp.csr_matrix((vals, (rows, cols)), shape=shape)

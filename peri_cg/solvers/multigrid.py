@@ -261,7 +261,7 @@ def solve_multigrid(hierarchy, problem: Problem, comm, prefix: str = "mg_", leve
 
 
 def distributed_constrained_interpolation(hierarchy, problem: Problem, fine: int, coarse: int, comm):
-    """`constrained_interpolation` of a distributed hierarchy (coarsening/distributed.py), built
+    """`constrained_interpolation` of a distributed hierarchy (coarsening/distributed_hierarchy.py), built
     from each rank's rows of P^{0<-coarse} without gathering them: the rows at the nodes of level
     `fine`, restricted to the free DOFs, plus the identity between the constrained DOFs; laid out
     by the node ranges of the two levels."""

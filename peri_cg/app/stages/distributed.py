@@ -2,7 +2,7 @@
 
 Every rank builds only its part of the model: its owned nodes and their ghosts, with the bonds
 among them cut by the cracks (model/partition.py), then the rows of K^0 it owns, and its share of
-every localized level (coarsening/distributed.py). No rank holds all of the bonds, of K^0, of P
+every localized level (coarsening/distributed.py, distributed_hierarchy.py). No rank holds all of the bonds, of K^0, of P
 or of K^m; the body's coordinates, volumes and node sets are replicated (O(N) numbers). The
 later stages read the hierarchy as any other: ``hierarchy[m]`` is a Level on the distributed K^m.
 """
@@ -42,7 +42,7 @@ def run_assemble(context: Context) -> None:
 
 def run_coarsen(context: Context, masses: np.ndarray) -> None:
     """The hierarchy over K^0: node sets of every level; operators built by the coarsen stage."""
-    from peri_cg.coarsening.distributed import DistributedImplicit, DistributedLocalized, hierarchy_on
+    from peri_cg.coarsening.distributed_hierarchy import DistributedImplicit, DistributedLocalized, hierarchy_on
 
     table = context.scene.section("coarsening")
     method = context.method
