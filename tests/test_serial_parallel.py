@@ -54,8 +54,8 @@ def test_serial_equals_parallel(serial_reports, tmp_path, name, ranks):
 def test_the_distributed_route_equals_the_replicated_one(tmp_path):
     """plate_distributed_2d (a coarser copy: 1,250 nodes, radius 2): serially it takes the
     replicated route, on 2 and 3 ranks the distributed one, which holds only each rank's rows of
-    K^0 (report "parallel"); the reports agree to 1e-12, error bounds included. The explicit
-    route = "distributed" on one rank gives the same report too."""
+    K^0 (report "parallel"); the reports agree to 1e-12, error bounds and spectra included. The
+    explicit route = "distributed" on one rank gives the same report too."""
     import tomllib
 
     from peri_cg.files import scene_toml
@@ -64,6 +64,7 @@ def test_the_distributed_route_equals_the_replicated_one(tmp_path):
     data["body"]["spacing"] = 0.04
     data["coarsening"]["radius"] = 2
     del data["outputs"]["displacement_figure"]
+    data["outputs"]["stability"] = True  # SLEPc spectra of the distributed levels
     scene = tmp_path / "plate_distributed_2d.toml"
     scene.write_text(scene_toml.dumps(data))
     forced = tmp_path / "forced.toml"
@@ -77,7 +78,7 @@ def test_the_distributed_route_equals_the_replicated_one(tmp_path):
         rows = report["parallel"]["rows_per_rank"]
         assert report["parallel"]["route"] == "distributed" and len(rows) == ranks
         assert sum(rows) == 2 * report["model"]["nodes"] and (ranks == 1 or max(rows) < sum(rows))
-        assert report["levels"][1]["error_bound"] > 0
+        assert report["levels"][1]["error_bound"] > 0 and report["levels"][2]["stability"]["nullspace_is_rigid"]
         result = agreement.compare(serial, report, 1e-12)
         assert result.compared > 40
         assert result.passed, (ranks, result.summary())

@@ -254,7 +254,6 @@ def localized_scene(**outputs) -> dict:
 
 @pytest.mark.parametrize("change, field", [
     (lambda d: d["coarsening"].update(method="exact", radius=None), "coarsening.method"),
-    (lambda d: d["outputs"].update(stability=True), "outputs.stability"),
     (lambda d: d["outputs"].update(refine={"region": "right"}), "outputs.refine"),
     (lambda d: d["outputs"].update(hierarchy_file=True), "outputs.hierarchy_file"),
     (lambda d: d["outputs"].update(micromodulus_figure={"node": [0.4, 0.2]}), "outputs.micromodulus_figure"),
@@ -296,11 +295,11 @@ def test_a_level0_scene_takes_the_distributed_route_with_any_method():
                          ids=["localized", "implicit"])
 def test_the_distributed_route_in_process_on_one_rank_matches_the_replicated_run(tmp_path, coarsening):
     """route = "distributed" on one rank (the same stages, no global bonds): the same levels,
-    forces and bounds as the replicated run, to 1e-12; the report says which route ran. The
-    implicit (matrix-free exact) levels agree too: the same inner and outer CG iterations."""
+    forces, bounds and spectra (outputs.stability) as the replicated run, to 1e-12; the report says
+    which route ran. The implicit (matrix-free exact) levels agree too."""
     from peri_cg.studies import agreement
 
-    data = localized_scene(vtu=True)
+    data = localized_scene(vtu=True, stability=coarsening["method"] == "localized")  # (no spectra of implicit levels)
     data["coarsening"] = {"levels": 2, **coarsening}
     data["crack"] = [{"segment": [[0.4, 0.0], [0.4, 0.12]]}]
     replicated = run_inprocess(data, tmp_path / "replicated")
@@ -310,3 +309,15 @@ def test_the_distributed_route_in_process_on_one_rank_matches_the_replicated_run
     assert distributed["model"]["bonds"] == replicated["model"]["bonds"] > 0
     result = agreement.compare(replicated, dict(distributed, scene_sha256=replicated["scene_sha256"]), 1e-12)
     assert result.compared > 30 and result.passed, result.summary()
+
+
+def test_spectra_of_matrix_free_levels_are_refused_before_anything_runs():
+    """outputs.stability with the implicit method: SLEPc's shift and invert needs a stored K^m;
+    refused naming the field (it used to fail inside the eigensolver, "method duplicate()")."""
+    from peri_cg.app.plan import make_plan
+    from peri_cg.app.scene import SceneError
+
+    data = base_scene(stability=True)
+    data["coarsening"] = {"levels": 2, "method": "implicit"}
+    with pytest.raises(SceneError, match="outputs.stability: the spectra need stored levels"):
+        make_plan(parsed(data))

@@ -89,6 +89,10 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
         stability, warn_only = True, stability.get("warn_only", False)
     else:
         stability, warn_only = bool(stability), False
+    if stability and levels > 0 and coarsening.get("method") == "implicit":
+        raise scene.error("outputs.stability", "the spectra need stored levels (shift and invert factors K^m), and the "
+                                               "implicit method's levels are matrix-free; use method 'localized' or "
+                                               "'exact' for the spectra, or drop outputs.stability")
     operators = set(solve) | (set(range(levels + 1)) if figure is not None or stability else set())
     if refine is not None:
         operators |= {0, refine["level"]}
@@ -138,7 +142,7 @@ def blockers(scene: Scene, plan: Plan) -> list[str]:
     if plan.levels > 0 and method not in ("localized", "implicit"):
         out.append(f"coarsening.method = {method!r} builds every level on each rank (the distributed route coarsens "
                    f"with method 'localized' or 'implicit')")
-    for field, wanted in (("outputs.stability", plan.stability), ("outputs.micromodulus_figure",
+    for field, wanted in (("outputs.micromodulus_figure",
                           plan.micromodulus_node is not None), ("outputs.refine", plan.refine is not None),
                           ("outputs.error_vs_runtime", plan.error_vs_runtime), ("outputs.hierarchy_file",
                           plan.hierarchy_file), ("[dynamics]", plan.dynamics is not None)):

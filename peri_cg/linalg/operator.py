@@ -282,7 +282,24 @@ class PetscOperator(LevelOperator):
         return int(self.mat.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["memory"])
 
     def symmetry_error(self) -> float:
-        return SparseOperator(self.array).symmetry_error()
+        """||K - K^T||_F / ||K||_F, distributed (MatTranspose, MatAXPY, MatNorm)."""
+        from petsc4py import PETSc
+
+        with pp.destroying(self.mat.transpose(PETSc.Mat())) as D:  # out=: 3.18 transposes in place otherwise
+            D.axpy(-1.0, self.mat, structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+            return float(D.norm(PETSc.NormType.FROBENIUS) / self.mat.norm(PETSc.NormType.FROBENIUS))
+
+    def extended_product(self, x) -> np.ndarray:
+        """`LevelOperator.extended_product` distributed: each rank forms its own rows in extended
+        precision (as SparseOperator does), and the rows are gathered."""
+        if self.mat.getType() not in ("seqaij", "mpiaij"):
+            return super().extended_product(x)
+        first, stop = self.mat.getOwnershipRange()
+        indptr, indices, data = self.mat.getValuesCSR()  # this rank's rows, global columns
+        rows = SparseOperator(sp.csr_matrix((data, indices, indptr), shape=(stop - first, self.shape[1])))
+        part = rows.extended_product(x)
+        comm = self.mat.getComm()
+        return part if comm.getSize() == 1 else np.concatenate(comm.tompi4py().allgather(part))
 
     def node_graph(self, dof: int) -> sp.coo_matrix:
         return SparseOperator(self.array).node_graph(dof)
