@@ -321,3 +321,31 @@ def test_spectra_of_matrix_free_levels_are_refused_before_anything_runs():
     data["coarsening"] = {"levels": 2, "method": "implicit"}
     with pytest.raises(SceneError, match="outputs.stability: the spectra need stored levels"):
         make_plan(parsed(data))
+
+
+def test_more_ranks_than_nodes_is_a_clear_error_on_the_distributed_route():
+    """A rank that would own no node: refused naming parallel.route before any work (it used to
+    surface as "Body.points is empty" about the horizon)."""
+    from peri_cg.app.plan import make_plan
+    from peri_cg.app.scene import SceneError, build
+    from peri_cg.app.stages import Context
+    from peri_cg.app.stages import distributed as route
+    from peri_cg.app.stages.base import Remap, remapped
+    from peri_cg.errors import InputError
+
+    class ManyRanks:  # more ranks than the plate's 128 nodes
+        def getSize(self):
+            return 200
+
+        def getRank(self):
+            return 0
+
+    data = base_scene()
+    data["outputs"], data["coarsening"] = {"solve_levels": [0]}, {"levels": 0}
+    scene = parsed(data)
+    plan = make_plan(scene, ranks=200)
+    context = Context(scene, plan, ManyRanks())
+    context.model = build(scene, bonds=False)
+    with pytest.raises(SceneError, match=r"parallel.route: 200 ranks for a body of 128 nodes"):
+        with remapped(scene, (Remap(InputError, "horizon"),)):
+            route.run_model(context)

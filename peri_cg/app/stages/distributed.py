@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from peri_cg.app.stages.base import Context
+from peri_cg.errors import InputError
 
 
 def run_model(context: Context) -> None:
@@ -20,6 +21,10 @@ def run_model(context: Context) -> None:
     from peri_cg.model import partition
 
     model, comm = context.model, context.comm
+    if comm.getSize() > model.body.n_nodes:
+        raise InputError(f"{comm.getSize()} ranks for a body of {model.body.n_nodes} nodes: on the distributed route "
+                         f"every rank owns nodes; run on at most {model.body.n_nodes} ranks, or set [parallel] "
+                         f"route = 'replicated'", field="parallel.route")
     context.disc = disc = model.discretization()
     local = context.local = disc.local(comm, disc.stencil())
     first, stop = petsc.node_range(model.body.n_nodes, comm)
