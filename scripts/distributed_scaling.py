@@ -34,9 +34,9 @@ import time
 
 import numpy as np
 
-from peri_cg.files.cache import atomic_text
 from peri_cg.studies.cost_model import CLUSTER, fit, message_seconds, per_rank
 from peri_cg.studies.footprint import Stages, max_op, status
+from scaling import write_between  # noqa: E402  (scripts/scaling.py)
 
 BEGIN, END = "<!-- distributed:begin -->", "<!-- distributed:end -->"
 # The coarse levels of each dimension (2D: levels 1-2, radius 1, group 1; 3D: level 1, radius 1,
@@ -112,7 +112,10 @@ def worker(dim: int, n: int, out: str):
         agree = float(np.abs(mg_solution.u - gamg_solution.u).max() / np.abs(gamg_solution.u).max())
         nnz = [int(hierarchy[m].operator.mat.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"]) for m in [0] + levels]
     if comm.getRank() == 0:
+        from peri_cg.app.environment import blas_kernel
+
         record = {"dim": dim, "n": n, "ranks": comm.getSize(), "dofs": dim * body.n_nodes, "nonzeros": nnz,
+                  "blas": blas_kernel(), "date": time.strftime("%Y-%m-%d"),
                   "ghost_nodes": ghosts, "mg": {k: mg[k] for k in ("iterations", "setup_seconds", "solve_seconds",
                                                                    "operator_complexity")},
                   "gamg": {k: gamg[k] for k in ("iterations", "setup_seconds", "solve_seconds", "operator_complexity")},
@@ -223,14 +226,6 @@ def model_tables(results: list[dict], dim: int) -> list[str]:
     return lines + [""]
 
 
-def write_between(path: str, text: str):
-    """Replace what lies between the markers BEGIN and END of the file with `text` (atomically)."""
-    with open(path) as f:
-        head, rest = f.read().split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    atomic_text(path, head + BEGIN + "\n" + text + END + tail)
-
-
 def main():
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
         worker(int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])
@@ -268,12 +263,14 @@ def main():
                     results.append(run(dim, n, ranks, folder, not args.no_trim))
                     print(f"{dim}D n={n} ranks={ranks}: {time.perf_counter() - t0:.1f} s, peak {peak(results[-1]):.0f} MB",
                           flush=True)
+    first = results[0] if results else {}  # what the workers recorded (a render keeps their BLAS and date)
     flags = (f" --sizes3d {' '.join(map(str, args.sizes3d))}" if args.sizes3d else "") + (" --no-trim" if args.no_trim else "")
     text = (f"Command: `.venv/bin/python scripts/distributed_scaling.py --sizes {' '.join(map(str, args.sizes))}{flags}`; "
-            f"BLAS: {blas_kernel()}; {time.strftime('%Y-%m-%d')}; 2 shared cores.\n\n" + tables(results))
+            f"BLAS: {first.get('blas', blas_kernel())}; {first.get('date', time.strftime('%Y-%m-%d'))}; "
+            f"2 shared cores.\n\n" + tables(results))
     print(text)
     if args.write:
-        write_between(args.write, text)
+        write_between(args.write, BEGIN, END, text)
 
 
 if __name__ == "__main__":

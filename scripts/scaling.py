@@ -203,12 +203,14 @@ def tables(results: list[dict]) -> str:
 
 
 def write_between(path: str, begin: str, end: str, text: str):
-    """Replace what lies between the markers `begin` and `end` of the file with `text`."""
+    """Replace what lies between the markers `begin` and `end` of the file with `text`, atomically
+    (the doc is never left half-written). Also used by bench_multigrid.py and distributed_scaling.py."""
+    from peri_cg.files.cache import atomic_text
+
     with open(path) as f:
         doc = f.read()
     start, stop = doc.index(begin) + len(begin), doc.index(end)
-    with open(path, "w") as f:
-        f.write(doc[:start] + "\n" + text + "\n" + doc[stop:])
+    atomic_text(path, doc[:start] + "\n" + text.rstrip("\n") + "\n" + doc[stop:])
 
 
 def main():

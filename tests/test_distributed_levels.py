@@ -269,3 +269,18 @@ def test_thesymmetric_copy_of_a_level_takes_entries_outside_the_transposed_patte
     K = petsc.matrix_from_rows(sp.csr_matrix(dense[first:stop]), n, 1, PETSc.COMM_WORLD)
     with petsc.destroying(symmetric_copy(K)) as S:
         assert np.abs(petsc.gather_matrix(S).toarray() - 0.5 * (dense + dense.T)).max() <= 1e-15
+
+
+def test_the_distributed_transfer_restricts_with_the_transpose(PETSc):
+    """DistributedTransfer.restrict is P^T f: equal to the serial transfer's, and adjoint to
+    prolong (f . P u = P^T f . u), to round-off."""
+    disc, keep = _setup("plate-bb-crack")
+    serial = _serial(disc, keep, 1, 2, 1)
+    with coarsen_distributed(disc, PETSc.COMM_WORLD, 1, keep, radius=2, group=1, certify=False) as dist:
+        transfer = dist[1].transfer
+        rng = np.random.default_rng(5)
+        f, u = rng.standard_normal(dist[0].n_dofs), rng.standard_normal(dist[1].n_dofs)
+        restricted = transfer.restrict(f)
+        want = serial[1].transfer.restrict(f)
+        assert np.abs(restricted - want).max() <= 1e-12 * np.abs(want).max()
+        assert abs(f @ transfer.prolong(u) - restricted @ u) <= 1e-12 * np.abs(f).sum() * np.abs(want).max()

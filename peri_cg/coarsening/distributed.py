@@ -158,7 +158,7 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
              "ghost_nodes": int(comm.tompi4py().allreduce(len(local.nodes) - local.n_owned)),
              "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
     if certify:
-        stats.update(level_bound(K0, norm_R, K, nodes, dof, comm))
+        stats.update(level_bound(K0, norm_R, K, nodes, dof))
     return P, K, stats
 
 
@@ -211,16 +211,13 @@ def residual_norm(KP, nodes: np.ndarray, dof: int) -> float:
     return norm_upper_mat(KP)
 
 
-def level_bound(K0, norm_R: float, K, nodes: np.ndarray, dof: int, comm) -> dict:
+def level_bound(K0, norm_R: float, K, nodes: np.ndarray, dof: int) -> dict:
     """The certified relative error bound of localized.py (Builder.bounds), distributed, from the
     residual's norm bound (`residual_norm`), K_ff of K^0 and K^m."""
-    from petsc4py import PETSc
+    from peri_cg.linalg.operator import PetscOperator
 
-    first, stop = K0.getOwnershipRange()
-    kept = _kept_mask(K0.getSize()[0], nodes, dof)
-    owned_free = np.flatnonzero(~kept[first:stop]).astype(PETSc.IntType) + first
-    index_set = PETSc.IS().createGeneral(owned_free, comm=comm)
-    with petsc.destroying(index_set, K0.createSubMatrix(index_set, index_set)) as (_, K_ff):
+    free = np.flatnonzero(~_kept_mask(K0.getSize()[0], nodes, dof))
+    with petsc.destroying(PetscOperator(K0).block(free, free).mat) as K_ff:
         lam_min = certified_lambda_min_mat(K_ff)
     top = extreme_eigenvalue(K, largest=True)
     return dict(certificate(norm_R, lam_min, top), lambda_max=top)

@@ -23,7 +23,7 @@ import numpy as np
 from peri_cg.coarsening.base import LevelBuild
 from peri_cg.coarsening.distributed import (Discretization, symmetric_copy, localized_level,
                                             release_freed_memory)
-from peri_cg.coarsening.hierarchy import Hierarchy, Level
+from peri_cg.coarsening.hierarchy import Hierarchy, Level, check_levels
 from peri_cg.coarsening.implicit import Implicit
 from peri_cg.coarsening.localized import DEFAULT_RADIUS, Localized, search_radius
 from peri_cg.coarsening.selection import level_nodes
@@ -41,15 +41,16 @@ class DistributedTransfer:
         self.P, self.fine, self.coarse = P, fine, coarse
 
     def prolong(self, u_coarse: np.ndarray) -> np.ndarray:
-        return self._apply(self.P.mult, self.P.createVecs(), u_coarse)
+        coarse, fine = self.P.createVecs()  # (right, left)
+        return self._apply(self.P.mult, coarse, fine, u_coarse)
 
     def restrict(self, f_fine: np.ndarray) -> np.ndarray:
-        left, right = self.P.createVecs()
-        return self._apply(self.P.multTranspose, (left, right), f_fine)
+        coarse, fine = self.P.createVecs()
+        return self._apply(self.P.multTranspose, fine, coarse, f_fine)
 
     @staticmethod
-    def _apply(product, vectors, x):
-        with petsc.destroying(*vectors) as (source, target):
+    def _apply(product, source, target, x):
+        with petsc.destroying(source, target):
             lo, hi = source.getOwnershipRange()
             source.setArray(np.asarray(x, dtype=float).ravel()[lo:hi])
             product(source, target)
@@ -129,21 +130,17 @@ class DistributedImplicit(Implicit):
     def build(self, hierarchy, m: int) -> LevelBuild:
         from petsc4py import PETSc
 
-        from peri_cg.coarsening.implicit import ImplicitTransfer
         from peri_cg.linalg.implicit import ImplicitSchur
         from peri_cg.linalg.operator import PetscOperator
 
-        K0, level = hierarchy.levels[0].operator.mat, hierarchy.levels[m]
+        level0, level = hierarchy.levels[0], hierarchy.levels[m]
+        K0 = level0.operator.mat
         P, K_local, _ = localized_level(self.disc, K0, level.nodes, m, hierarchy.comm, self.radius, certify=False)
         P.destroy()
         self._preconditioners.append(K_local)
-        kept = (level.dof * level.nodes[:, None] + np.arange(level.dof)).ravel()
-        op = ImplicitSchur(K0, kept, PetscOperator(K_local), self.tolerance, f"implicit_l{m}_inner_")
-        self._operators.append(op)
-        lam_min = certified_lambda_min_mat(op.K_ff.mat)
-        gershgorin = float(op.K_ff.mat.norm(PETSc.NormType.INFINITY))
-        stats = {"error_bound": min(1.0, gershgorin / lam_min * self.tolerance), "cond_ff_bound": gershgorin / lam_min}
-        return LevelBuild(op, ImplicitTransfer(op, 0, m), stats)
+        op = ImplicitSchur(K0, level0.dofs(level.nodes), PetscOperator(K_local), self.tolerance, f"implicit_l{m}_inner_")
+        K_ff = op.K_ff.mat
+        return self.built_level(op, m, certified_lambda_min_mat(K_ff), float(K_ff.norm(PETSc.NormType.INFINITY)))
 
     def release(self):
         super().release()
@@ -161,9 +158,7 @@ class DistributedHierarchy(Hierarchy):
 
     def close(self):
         super().close()
-        mat = self.levels[0].operator.mat if self.levels[0].operator is not None else None
-        if mat is not None:
-            mat.destroy()
+        self.levels[0].operator.destroy()  # K^0, which the hierarchy owns (hierarchy_on)
 
     @property
     def pieces(self) -> np.ndarray:
@@ -199,8 +194,7 @@ def hierarchy_on(disc: Discretization, K0, labels: np.ndarray, comm, levels: int
     `build` (default: all) and for any other when first used. The hierarchy owns K0 from here."""
     from peri_cg.linalg.operator import PetscOperator
 
-    if not isinstance(levels, (int, np.integer)) or levels < 0:
-        raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
+    check_levels(levels)
     records = [Level(0, np.arange(disc.body.n_nodes), disc.body.volumes.copy(), PetscOperator(K0), disc.dof,
                      pieces=labels)]
     for m, (nodes, volumes) in enumerate(level_nodes(disc.body, levels, keep, labels, disc.dof, floating)[1:],
@@ -224,9 +218,7 @@ def coarsen_distributed(disc: Discretization, comm, levels: int, keep: Sequence[
     from level 0, as the serial localized method), at a fixed `radius` and `group`, or at the
     radius per level that `tolerance` chooses (then `radius` is ignored); operators built for the
     levels in `build` (default: all)."""
-    if not isinstance(levels, (int, np.integer)) or levels < 0:
-        raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
-    # the knobs checked before K^0 is assembled
+    check_levels(levels)  # the levels and the knobs checked before K^0 is assembled
     method = DistributedLocalized(disc, None if tolerance is not None else radius, group, certify, tolerance)
     K0, labels = level0(disc, comm)
     return hierarchy_on(disc, K0, labels, comm, levels, keep, method, floating, build, mass)

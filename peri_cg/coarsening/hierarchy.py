@@ -282,6 +282,12 @@ class Hierarchy:
         return level.lumped_mass
 
 
+def check_levels(levels) -> None:
+    """InputError (field coarsening.levels) unless `levels` is a whole number >= 0."""
+    if not isinstance(levels, (int, np.integer)) or levels < 0:
+        raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
+
+
 def coarsen(body: Body, K0, dof: int, levels: int, keep: Sequence[int] | np.ndarray = (),
             method: str | Coarsener = "exact", build: Sequence[int] | None = None, floating: str = "keep",
             comm=None, mass: np.ndarray | None = None, parts=None, **options) -> Hierarchy:
@@ -295,8 +301,7 @@ def coarsen(body: Body, K0, dof: int, levels: int, keep: Sequence[int] | np.ndar
     (`model.assembly.stiffness_parts`), which the localized method needs.
     """
     method = method if isinstance(method, Coarsener) else make(method, **options)
-    if not isinstance(levels, (int, np.integer)) or levels < 0:
-        raise InputError(f"coarsening levels must be a whole number >= 0, got {levels!r}", field="coarsening.levels")
+    check_levels(levels)
     if K0.shape != (body.n_nodes * dof, body.n_nodes * dof):
         raise InputError(f"K0 has shape {K0.shape}; a body of {body.n_nodes} nodes with {dof} DOFs "
                          f"per node needs {(body.n_nodes * dof,) * 2}")

@@ -52,10 +52,14 @@ class Implicit(Coarsener):
         builder = Builder.for_level(hierarchy, m)
         P = builder.prolongation(self.radius)
         preconditioner = SparseOperator(sp.csr_matrix(P.T @ builder.K @ P))
-        K_ff = builder.K[builder.free][:, builder.free]
-        lam_min = certified_lambda_min(K_ff)
-        gershgorin = float(abs(K_ff).sum(axis=1).max())
         op = ImplicitSchur(builder.K, builder.kept, preconditioner, self.tolerance, f"implicit_l{m}_inner_")
+        K_ff = op.K_ff.array
+        return self.built_level(op, m, certified_lambda_min(K_ff), float(abs(K_ff).sum(axis=1).max()))
+
+    def built_level(self, op: ImplicitSchur, m: int, lam_min: float, gershgorin: float) -> LevelBuild:
+        """The built level of the matrix-free `op` (kept for `release`), with its bound from a
+        certified lambda_min(K_ff) and the Gershgorin bound max_i sum_j |K_ff,ij| of lambda_max:
+        cond(K_ff) x the inner tolerance."""
         self._operators.append(op)
         stats = {"error_bound": min(1.0, gershgorin / lam_min * self.tolerance), "cond_ff_bound": gershgorin / lam_min}
         return LevelBuild(op, ImplicitTransfer(op, 0, m), stats)

@@ -267,7 +267,7 @@ def distributed_constrained_interpolation(hierarchy, problem: Problem, fine: int
     by the node ranges of the two levels."""
     lf, lc = hierarchy[fine], hierarchy[coarse]
     dof = lc.dof
-    P = hierarchy[coarse].transfer.P
+    P = lc.transfer.P
     first, _ = P.getOwnershipRange()
     indptr, indices, data = P.getValuesCSR()
     rows = first + np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
@@ -311,7 +311,7 @@ def solve_multigrid_distributed(hierarchy, problem: Problem, comm, prefix: str =
         if two_level:
             coarse = hierarchy[chosen[-1]]
             fixed = problem.constraints(coarse)[0]
-            Am = hierarchy[chosen[-1]].operator.mat.duplicate(copy=True)
+            Am = coarse.operator.mat.duplicate(copy=True)
             owned.append(Am)
             lo, hi = Am.getOwnershipRange()
             Am.zeroRowsColumns(fixed[(fixed >= lo) & (fixed < hi)].astype(PETSc.IntType), diag=1.0)

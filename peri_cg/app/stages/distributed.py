@@ -49,12 +49,11 @@ def run_coarsen(context: Context, masses: np.ndarray) -> None:
     """The hierarchy over K^0: node sets of every level; operators built by the coarsen stage."""
     from peri_cg.coarsening.distributed_hierarchy import DistributedImplicit, DistributedLocalized, hierarchy_on
 
-    table = context.scene.section("coarsening")
-    method = context.method
-    if context.plan.levels > 0 and method.name == "localized":  # plan.route: localized or implicit
-        method = DistributedLocalized(context.disc, table.get("radius"), table.get("group"),
-                                      tolerance=table.get("tolerance"))
+    method = context.method  # the scene's, its options checked (plan.route: localized or implicit)
+    if context.plan.levels > 0 and method.name == "localized":
+        method = DistributedLocalized(context.disc, method.radius, method.group, tolerance=method.tolerance)
     elif context.plan.levels > 0:
         method = DistributedImplicit(context.disc, method.tolerance, method.radius)
+    floating = context.scene.section("coarsening").get("floating", "keep")
     context.hierarchy = hierarchy_on(context.disc, context.K0, context.pieces, context.comm, context.plan.levels,
-                                     context.keep, method, table.get("floating", "keep"), build=[], mass=masses)
+                                     context.keep, method, floating, build=[], mass=masses)
