@@ -11,7 +11,9 @@ at radius 1, group 1 (the PCMG variant of docs/multigrid.md), no certificate. St
 and metered per rank (peri_cg/studies/footprint.py):
 
     K0            local model (owned nodes + ghosts, local bonds) and the distributed K^0
-    selection     pieces (partition.components) and the node sets of levels 1-2 (replicated, O(N))
+    pieces        the pieces cracks cut (partition.components: the local bond graphs, their chains gathered)
+    selection     the node sets and volumes of levels 1-2 (coarsening/distributed_selection.py: each
+                  rank decides its owned nodes; the sets, 1/2^(d m) of the nodes, replicated)
     level m       the local model out to the patch reach, patch solves, P (MPIAIJ), MatPtAP
     factor L0     MUMPS LDL^T of the constrained K^0 (distributed)
     solve MG      CG + PCMG over levels 0, 2 with the distributed P (set-up included)
@@ -34,7 +36,7 @@ import time
 
 import numpy as np
 
-from peri_cg.studies.cost_model import CLUSTER, fit, message_seconds, per_rank
+from peri_cg.studies.cost_model import CLUSTER, fit, message_seconds, per_rank, split_by_ranks
 from peri_cg.studies.footprint import Stages, max_op, status
 from scaling import write_between  # noqa: E402  (scripts/scaling.py)
 
@@ -45,7 +47,7 @@ LEVELS = {2: ([1, 2], 1, 1), 3: ([1], 1, 2)}
 
 
 def stages_of(dim: int) -> list[str]:
-    return ["K0", "selection"] + [f"level {m}" for m in LEVELS[dim][0]] + ["factor L0", "solve MG", "solve GAMG"]
+    return ["K0", "pieces", "selection"] + [f"level {m}" for m in LEVELS[dim][0]] + ["factor L0", "solve MG", "solve GAMG"]
 
 
 def worker(dim: int, n: int, out: str):
@@ -86,9 +88,10 @@ def worker(dim: int, n: int, out: str):
         local = disc.local(comm, disc.stencil())
         ghosts = comm.tompi4py().allgather(len(local.nodes) - local.n_owned)
         K0 = partition.distributed_stiffness(local, body.n_nodes, disc.materials, comm, disc.mixing)
-    with stage("selection"):
+    with stage("pieces"):
         _, labels = partition.components(local, body.n_nodes, comm)
         del local
+    with stage("selection"):
         hierarchy = hierarchy_on(disc, K0, labels, comm, levels[-1], problem.nodes_to_keep(),
                                  DistributedLocalized(disc, radius=radius, group=group, certify=False), build=[])
     for m in levels:
@@ -188,8 +191,9 @@ def dimension_tables(results: list[dict], dim: int) -> list[str]:
 
 
 # How each stage of the distributed route scales to the cluster (peri_cg/studies/cost_model.py):
-# local work over owned + halo nodes, a global MUMPS factorization, or O(N) on every rank.
-KINDS = {"K0": "local", "selection": "replicated", "factor L0": "factorization", "solve MG": "local",
+# local work over owned + halo nodes, a global MUMPS factorization, O(N) on every rank, or
+# "mixed": a replicated part and a local one, told apart by the 1- and 2-rank runs of the largest size.
+KINDS = {"K0": "local", "pieces": "mixed", "selection": "mixed", "factor L0": "factorization", "solve MG": "local",
          "solve GAMG": "local"}
 
 
@@ -202,6 +206,7 @@ def model_tables(results: list[dict], dim: int) -> list[str]:
     t, m = fit(serial, stages, "seconds"), fit(serial, stages, "own_mb")
     big = serial[-1]
     n0 = big["dofs"]
+    pair = next((r for r in results if r["ranks"] == 2 and r["dofs"] == n0), None)
     c = CLUSTER
     halo, patch_halo, mb, message = message_seconds(dim)
     lines = [f"**{dim}D fits** (1 rank, {len(serial)} sizes): seconds = c N^p and the stage's own MB = c N^p; and the "
@@ -216,13 +221,26 @@ def model_tables(results: list[dict], dim: int) -> list[str]:
     for name in stages:
         kind = KINDS.get(name, "local")
         seconds, gb = big["stages"][name]["seconds"], max(big["stages"][name]["own_mb"]) / 1024
-        s_rank, gb_rank = per_rank(kind, seconds, gb, n0, dim, patches=name.startswith("level"))
+        if kind == "mixed" and pair is None:
+            kind = "replicated"  # no 2-rank run to tell the parts apart: the whole stage on every rank
+        if kind == "mixed":
+            two = pair["stages"][name]
+            (t_rep, t_div), (m_rep, m_div) = (split_by_ranks(seconds, two["seconds"]),
+                                              split_by_ranks(gb, max(two["own_mb"]) / 1024))
+            replicated, divided = per_rank("replicated", t_rep, m_rep, n0, dim), per_rank("local", t_div, m_div, n0, dim)
+            s_rank, gb_rank = replicated[0] + divided[0], replicated[1] + divided[1]
+            kind = f"mixed ({m_rep / gb:.0%} of the memory replicated)" if gb > 0 else kind
+        else:
+            s_rank, gb_rank = per_rank(kind, seconds, gb, n0, dim, patches=name.startswith("level"))
         if name.startswith("solve"):
             s_rank += 4 * big[name.split()[1].lower()]["iterations"] * message  # about 4 halo exchanges per iteration
         lines.append(f"| {name} | {kind} | {t[name][0]:.2f} | {t[name][1]:.2e} | {m[name][0]:.2f} | {m[name][1]:.2e} | "
                      f"{s_rank:.3g} | {gb_rank:.3g} |")
-    body_gb = c["N"] / dim * (dim + 2) * 8 / 2**30  # coordinates, volumes, material ids on every rank
-    lines.append(f"| body arrays | replicated | - | - | 1.00 | {(dim + 2) * 8 / dim / 2**20:.2e} | - | {body_gb:.3g} |")
+    # On every rank: the body's coordinates, volumes and material ids, level 0's node list and volumes,
+    # the pieces (int32), and each coarse level's nodes, volumes and pieces (1/2^(d m) of the nodes).
+    per_node = (dim + 2) * 8 + 16 + 4 + 20 * sum(2.0 ** (-dim * m) for m in range(1, LEVELS[dim][0][-1] + 1))
+    lines.append(f"| body and level arrays | replicated | - | - | 1.00 | {per_node / dim / 2**20:.2e} | - | "
+                 f"{c['N'] / dim * per_node / 2**30:.3g} |")
     return lines + [""]
 
 

@@ -128,7 +128,8 @@ def test_compare_scales_and_exclusions():
 
 
 def test_distributed_hierarchy_on_three_ranks():
-    """The distributed assembly and levels (tests/test_partition.py, tests/test_distributed_levels.py)
+    """The distributed assembly, levels and selection (tests/test_partition.py, test_distributed_levels.py,
+    test_distributed_selection.py)
     on 3 ranks, oversubscribed: each compares its distributed result with an independent serial one
     in the same process (make test-mpi runs them on 2)."""
     import subprocess
@@ -136,7 +137,8 @@ def test_distributed_hierarchy_on_three_ranks():
 
     tests = Path(__file__).resolve().parent
     cmd = [agreement.mpiexec(), "--oversubscribe", "-n", "3", sys.executable, "-m", "pytest", "-q", "--color=no",
-           "-p", "no:cacheprovider", "-m", "mpi", str(tests / "test_partition.py"), str(tests / "test_distributed_levels.py")]
+           "-p", "no:cacheprovider", "-m", "mpi", str(tests / "test_partition.py"), str(tests / "test_distributed_levels.py"),
+           str(tests / "test_distributed_selection.py")]
     proc = subprocess.run(cmd, env=agreement.child_env(), capture_output=True, text=True, timeout=600, cwd=tests.parent)
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-3000:]
     assert " passed" in proc.stdout and "failed" not in proc.stdout

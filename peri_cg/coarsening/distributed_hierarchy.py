@@ -23,6 +23,7 @@ import numpy as np
 from peri_cg.coarsening.base import LevelBuild
 from peri_cg.coarsening.distributed import (Discretization, symmetric_copy, localized_level,
                                             release_freed_memory)
+from peri_cg.coarsening.distributed_selection import DistributedSelection
 from peri_cg.coarsening.hierarchy import Hierarchy, Level, check_levels
 from peri_cg.coarsening.implicit import Implicit
 from peri_cg.coarsening.localized import DEFAULT_RADIUS, Localized, search_radius
@@ -165,6 +166,9 @@ class DistributedHierarchy(Hierarchy):
         """The piece (connected component of K^0's graph) of every level-0 node."""
         return self.levels[0].pieces
 
+    def selection(self) -> DistributedSelection:
+        return DistributedSelection(self.body, self.comm)
+
     def prolong(self, u: np.ndarray, m: int) -> np.ndarray:
         """P^{0<-m} u on every rank (u: the whole level-m vector)."""
         if m == 0:
@@ -190,15 +194,16 @@ def hierarchy_on(disc: Discretization, K0, labels: np.ndarray, comm, levels: int
                  method: DistributedLocalized | None = None, floating: str = "keep", build=None,
                  mass: np.ndarray | None = None) -> DistributedHierarchy:
     """The distributed hierarchy over an assembled K^0 (`level0`): node sets and volumes of every
-    level (replicated, from the coordinates and `labels`), operators built for the levels in
-    `build` (default: all) and for any other when first used. The hierarchy owns K0 from here."""
+    level (each rank deciding its owned nodes, coarsening/distributed_selection.py; the sets
+    replicated), operators built for the levels in `build` (default: all) and for any other when
+    first used. The hierarchy owns K0 from here."""
     from peri_cg.linalg.operator import PetscOperator
 
     check_levels(levels)
     records = [Level(0, np.arange(disc.body.n_nodes), disc.body.volumes.copy(), PetscOperator(K0), disc.dof,
                      pieces=labels)]
-    for m, (nodes, volumes) in enumerate(level_nodes(disc.body, levels, keep, labels, disc.dof, floating)[1:],
-                                         start=1):
+    selected = level_nodes(disc.body, levels, keep, labels, disc.dof, floating, DistributedSelection(disc.body, comm))
+    for m, (nodes, volumes) in enumerate(selected[1:], start=1):
         records.append(Level(m, nodes, volumes, None, disc.dof, pieces=labels[nodes]))
     hierarchy = DistributedHierarchy(disc.body, records, method or DistributedLocalized(disc), comm, mass)
     try:

@@ -25,7 +25,7 @@ import scipy.sparse as sp
 
 from peri_cg.coarsening.base import Coarsener
 from peri_cg.coarsening.methods import make
-from peri_cg.coarsening.selection import aggregate_volumes, level_nodes
+from peri_cg.coarsening.selection import Selection, level_nodes
 from peri_cg.errors import InputError
 from peri_cg.linalg.operator import LevelOperator, SparseOperator, as_operator
 from peri_cg.model import pieces
@@ -277,9 +277,12 @@ class Hierarchy:
                 level.lumped_mass = self.mass0.copy()
             else:
                 below = self.levels[m - 1]
-                level.lumped_mass = aggregate_volumes(self.body.points[below.nodes], self.nodal_mass(m - 1),
-                                                      below.nodes, level.nodes)
+                level.lumped_mass = self.selection().aggregate(below.nodes, self.nodal_mass(m - 1), level.nodes, m)
         return level.lumped_mass
+
+    def selection(self) -> Selection:
+        """The node-selection rules the levels were chosen by (their aggregation gives the masses)."""
+        return Selection(self.body)
 
 
 def check_levels(levels) -> None:

@@ -22,61 +22,112 @@ from peri_cg.model.body import Body
 log = logging.getLogger(__name__)
 
 
+def on_lattice(points: np.ndarray, origin: np.ndarray, h: float) -> bool:
+    """Do these points sit on the lattice of spacing h through `origin` (to 1e-6 h)?"""
+    index = (points - origin) / h
+    return bool(len(points) == 0 or np.abs(index - np.rint(index)).max() <= 1e-6)
+
+
 def lattice_index(body: Body) -> np.ndarray | None:
     """Integer lattice coordinates of the nodes, or None if the body is not on a regular lattice."""
-    h = body.h
-    index = (body.points - body.points.min(axis=0)) / h
-    rounded = np.rint(index)
-    if np.abs(index - rounded).max() > 1e-6:
+    origin = body.points.min(axis=0)
+    if not on_lattice(body.points, origin, body.h):
         return None
-    return rounded.astype(np.int64)
+    return np.rint((body.points - origin) / body.h).astype(np.int64)
+
+
+def retained_among(points: np.ndarray, indices: np.ndarray, m: int, h: float, origin: np.ndarray,
+                   lattice: bool) -> np.ndarray:
+    """Which of these nodes of level m-1 (`indices`, at `points`) level m keeps, by the lattice or
+    the cell rule (module docstring), keep-lists aside: a boolean mask. The cell rule decides a cell
+    from the nodes given, so every node of a cell must be among them for its winner to be right."""
+    if lattice:
+        return np.all(np.rint((points - origin) / h).astype(np.int64) % 2**m == 0, axis=1)
+    cell_size = h * 2**m
+    cell = np.floor((points - origin) / cell_size).astype(np.int64)
+    distance = np.linalg.norm(points - (origin + (cell + 0.5) * cell_size), axis=1)
+    order = np.lexsort((indices, distance, *cell.T[::-1]))
+    sorted_cells = cell[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = np.any(sorted_cells[1:] != sorted_cells[:-1], axis=1)
+    chosen = np.zeros(len(indices), dtype=bool)
+    chosen[order[first]] = True
+    return chosen
 
 
 def select_retained(body: Body, previous: np.ndarray, m: int, keep: np.ndarray,
                     lattice: np.ndarray | None) -> np.ndarray:
     """Level-0 indices of the nodes of level m, chosen among those of level m-1 (`previous`)."""
-    if lattice is not None:
-        chosen = np.all(lattice[previous] % 2**m == 0, axis=1)
-    else:
-        points = body.points[previous]
-        cell_size = body.h * 2**m
-        cell = np.floor((points - body.points.min(axis=0)) / cell_size).astype(np.int64)
-        centre = body.points.min(axis=0) + (cell + 0.5) * cell_size
-        distance = np.linalg.norm(points - centre, axis=1)
-        order = np.lexsort((previous, distance, *cell.T[::-1]))
-        sorted_cells = cell[order]
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = np.any(sorted_cells[1:] != sorted_cells[:-1], axis=1)
-        chosen = np.zeros(len(previous), dtype=bool)
-        chosen[order[first]] = True
+    chosen = retained_among(body.points[previous], previous, m, body.h, body.points.min(axis=0), lattice is not None)
     chosen |= np.isin(previous, keep)
     return previous[chosen]
 
 
-def aggregate_volumes(points_fine: np.ndarray, volumes_fine: np.ndarray, fine_nodes: np.ndarray,
-                      coarse_nodes: np.ndarray) -> np.ndarray:
-    """Each fine node's volume goes to its nearest coarse node; ties go to the lower node index."""
-    coarse_pos = np.searchsorted(fine_nodes, coarse_nodes)
-    points_fine = points_fine - points_fine.min(axis=0)  # distances exact to round-off of the body's size,
-    tree = cKDTree(points_fine[coarse_pos])               # not of its position (ties must stay ties)
+def nearest_retained(points_fine: np.ndarray, points_coarse: np.ndarray, coarse_nodes: np.ndarray,
+                     tie: float | None = None) -> tuple[np.ndarray, float]:
+    """(position in `coarse_nodes` of each fine point's nearest coarse node, the largest distance
+    at which a tie was looked for): distances within `tie` are ties, which go to the lower node
+    index. Default `tie`: 1e-7 of the median distance to the 8th nearest coarse node. Give the
+    points relative to a common origin near the body (distances exact to round-off of its size,
+    not of its position: ties must stay ties)."""
+    if len(coarse_nodes) == 0:
+        return np.zeros(len(points_fine), dtype=np.int64), np.inf
+    tree = cKDTree(points_coarse)
     k = min(8, len(coarse_nodes))
     dist, idx = tree.query(points_fine, k=k)
     dist, idx = dist.reshape(len(points_fine), k), idx.reshape(len(points_fine), k)
-    # Ties within 1e-7 of the node spacing: positions far from the origin carry round-off of order
-    # eps * |x|, which must not decide a tie.
-    tied = dist <= dist[:, :1] + 1e-7 * np.median(dist[:, -1])
+    if tie is None:  # positions far from the origin carry round-off of order eps |x|, which must not decide a tie
+        tie = 1e-7 * float(np.median(dist[:, -1])) if len(dist) else 0.0
+    tied = dist <= dist[:, :1] + tie
     candidates = np.where(tied, coarse_nodes[idx], np.iinfo(np.int64).max)
     owner = np.argmin(candidates, axis=1)
-    target = idx[np.arange(len(points_fine)), owner]
+    return idx[np.arange(len(points_fine)), owner], float(dist[:, 0].max() + tie) if len(dist) else 0.0
+
+
+def aggregate_volumes(points_fine: np.ndarray, volumes_fine: np.ndarray, fine_nodes: np.ndarray,
+                      coarse_nodes: np.ndarray, origin: np.ndarray | None = None,
+                      tie: float | None = None) -> np.ndarray:
+    """Each fine node's volume goes to its nearest coarse node; ties go to the lower node index
+    (`nearest_retained`; `origin` default: the fine points' lowest corner)."""
+    origin = points_fine.min(axis=0) if origin is None else origin
+    points_fine = points_fine - origin
+    target, _ = nearest_retained(points_fine, points_fine[np.searchsorted(fine_nodes, coarse_nodes)], coarse_nodes, tie)
     return np.bincount(target, weights=volumes_fine, minlength=len(coarse_nodes))
+
+
+class Selection:
+    """The rules of this module for a body, on one process: `retained` (the nodes of level m
+    among those of level m-1) and `aggregate` (volumes or masses of level m-1 to level m's
+    nearest node). coarsening/distributed_selection.py has the same two across MPI ranks."""
+
+    def __init__(self, body: Body):
+        self.body, self.origin = body, body.points.min(axis=0)
+        self.lattice = on_lattice(body.points, self.origin, body.h)
+
+    def tie(self, m: int) -> float:
+        """Distances to level m's nodes closer than this are ties (1e-7 of its cell size)."""
+        return 1e-7 * self.body.h * 2**m
+
+    def retained(self, previous: np.ndarray, m: int, keep: np.ndarray) -> np.ndarray:
+        points = self.body.points[previous]
+        chosen = retained_among(points, previous, m, self.body.h, self.origin, self.lattice)
+        return previous[chosen | np.isin(previous, keep)]
+
+    def aggregate(self, fine_nodes: np.ndarray, values: np.ndarray, coarse_nodes: np.ndarray, m: int) -> np.ndarray:
+        return aggregate_volumes(self.body.points[fine_nodes], values, fine_nodes, coarse_nodes, self.origin,
+                                 self.tie(m))
 
 
 FLOATING = ("keep", "refuse")
 
 
 def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), labels: np.ndarray | None = None,
-                dof: int | None = None, floating: str = "keep") -> list[tuple[np.ndarray, np.ndarray]]:
-    """(nodes, volumes) of levels 0..`levels`: the node selection alone, no operator.
+                dof: int | None = None, floating: str = "keep",
+                selection: Selection | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(nodes, volumes) of levels 0..`levels`: the node selection alone, no operator, by the rules
+    of `selection` (default: `Selection(body)`, on this process; a DistributedSelection decides
+    each rank's owned nodes, coarsening/distributed_selection.py: the same nodes, the volumes to
+    round-off).
 
     `labels` (the piece of each node, see pieces.components) enables the floating-piece rule:
     a piece whose rigid motion the retained nodes of a level do not fix would make K_ff
@@ -90,11 +141,11 @@ def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), 
     if labels is not None and dof is None:
         raise InputError("level_nodes: give dof (DOFs per node) with labels: it decides what pins a piece")
     keep = np.unique(np.asarray(keep, dtype=np.int64))
-    lattice = lattice_index(body)
+    selection = selection or Selection(body)
     out = [(np.arange(body.n_nodes), body.volumes.copy())]
     for m in range(1, levels + 1):
         below_nodes, below_volumes = out[-1]
-        nodes = select_retained(body, below_nodes, m, keep, lattice)
+        nodes = selection.retained(below_nodes, m, keep)
         if labels is not None:
             for piece, members in pieces.unpinned(labels, below_nodes, nodes, body.points, dof):
                 if floating == "refuse":
@@ -112,5 +163,5 @@ def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), 
             raise InputError(f"the body gives at most {m - 1} coarsening levels (level {m} would have "
                              f"{len(nodes)} of {len(below_nodes)} nodes); ask for fewer levels",
                              field="coarsening.levels")
-        out.append((nodes, aggregate_volumes(body.points[below_nodes], below_volumes, below_nodes, nodes)))
+        out.append((nodes, selection.aggregate(below_nodes, below_volumes, nodes, m)))
     return out

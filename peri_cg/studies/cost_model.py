@@ -7,6 +7,8 @@ distributed one). A record is one worker's JSON: ``dofs``, and per stage ``secon
 * `fit(records, stages, key)`: per stage (p, c) of key = c N^p (np.polyfit in log-log), from
   1-rank records of several sizes.
 * `halo_fraction(n, dim, width)`: ghost nodes over owned nodes of a square / cube subdomain.
+* `split_by_ranks(one, two)`: the part of a stage every rank does whole and the part that divides,
+  from its costs on 1 and 2 ranks (a stage of "mixed" kind).
 * `per_rank(...)`: a stage's time and memory per rank at CLUSTER["N"] DOFs on CLUSTER["ranks"]
   ranks, scaled from a measured size by its asymptotic law (LAWS), under the assumptions listed
   in docs/scaling.md: local stages weakly scaled over owned + halo nodes, the global sparse
@@ -70,3 +72,10 @@ def per_rank(kind: str, seconds: float, gb: float, n0: float, dim: int, patches:
         return seconds * N / n0, gb * N / n0
     extra = 1 + (patch_halo if patches else halo)
     return seconds * N / p / n0 * extra, gb * N / p / n0 * extra
+
+
+def split_by_ranks(one: float, two: float) -> tuple[float, float]:
+    """(replicated a, divided b) of a cost measured on 1 and 2 ranks, one = a + b and two = a + b / 2,
+    each part kept within [0, one]."""
+    a = min(max(2.0 * two - one, 0.0), one)
+    return a, one - a
