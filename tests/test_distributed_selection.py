@@ -103,3 +103,22 @@ def test_masses_of_a_distributed_hierarchy_equal_the_serial_ones(PETSc):
             assert np.array_equal(serial.levels[m].nodes, distributed.levels[m].nodes)
             assert np.allclose(distributed.nodal_mass(m), serial.nodal_mass(m), rtol=1e-14, atol=0)
             assert distributed.nodal_mass(m).sum() == pytest.approx(mass.sum(), rel=1e-13)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_rigid_motion_test_across_ranks_equals_the_serial_one(PETSc, dim):
+    # TSQR of each rank's rows of the rigid-mode matrix: the same answer as the SVD of all of it,
+    # for nodes that pin a piece and for degenerate ones that do not (one node; a line in 3D).
+    from peri_cg.model.pieces import pins_rigid_motion
+
+    body = pc.grid((2.0, 1.0) if dim == 2 else (2.0, 1.0, 1.0), 0.25)
+    selection = DistributedSelection(body, PETSc.COMM_WORLD)
+    on_line = np.flatnonzero(np.all(np.abs(body.points[:, 1:] - body.points[0, 1:]) < 1e-9, axis=1))
+    rng = np.random.default_rng(dim)
+    for held in [np.arange(body.n_nodes), rng.choice(body.n_nodes, 3, replace=False), on_line, np.array([5])]:
+        held = np.sort(held)
+        mine = held[selection.owned(held)]
+        for dof in (1, dim):
+            assert selection.pins(body.points[mine], dof) == pins_rigid_motion(body.points[held], dof), (held, dof)
+    assert not pins_rigid_motion(body.points[[5]], dim)  # degenerate cases are in the list: one node, and
+    assert pins_rigid_motion(body.points[on_line], dim) == (dim == 2)  # a line, which holds a 2D piece only

@@ -2,6 +2,7 @@
 
     hierarchy.py   Level, Hierarchy, coarsen: which levels exist and when each is built
     selection.py   node sets and aggregated volumes of every level (any method)
+    distributed_selection.py  the same rules across MPI ranks, each rank its owned nodes
     base.py        the method protocol (Coarsener, LevelBuild, Transfer)
     methods.py     the registry: scene name -> method class
     exact.py       Silling's exact condensation (Schur complements)

@@ -15,8 +15,8 @@ rank
 
 P is an MPIAIJ (rows: the level-0 node ranges, columns: the level-m node ranges), and
 K^m = P^T (K^0 P) is two PETSc products (MatMatMult, MatTransposeMatMult: faster than MatPtAP
-here, and K^0 P is the certificate's residual too). Node selection, volumes and masses are computed on every rank
-from the replicated coordinates (O(N) numbers, deterministic: the same on every rank). The
+here, and K^0 P is the certificate's residual too). Node selection, volumes and masses are decided by
+each rank for its owned nodes (coarsening/distributed_selection.py); the level's node set is then known on every rank. The
 certified error bound of localized.py is evaluated distributed: ||R||_2 <= min(||R||_F,
 sqrt(||R||_1 ||R||_inf)) of R = (K^0 P)_f, lambda_min(K_ff) by shift and invert and proved by
 the inertia of a distributed MUMPS LDL^T, lambda_max(K^m) by Krylov-Schur (both to 1e-12, so the

@@ -12,6 +12,10 @@ owned nodes and their neighbours out to a reach, never at the whole body:
   reach, no node outside it can be nearer, so the choice is the serial one. Otherwise (a hole
   can push the nearest node further away) the reach doubles, on every rank, until it does. The
   owned contributions are summed across the ranks (one reduction of level m's length).
+* `unpinned`: whether the retained nodes of a piece fix its rigid motion is the rank of their
+  rigid-mode matrix R (model/pieces.py). Its rows are spread over the ranks: each rank reduces its
+  rows to a small triangular factor (QR), and the stacked factors have R's singular values (TSQR);
+  the centre, size and scale of R are reduced first, as the serial test forms them.
 
 So every rank works on O(N / ranks) nodes; what it keeps is level m's node set and volumes
 (1/2^(d m) of the nodes, replicated, as the hierarchy's Level holds them). The nodes equal the
@@ -25,6 +29,7 @@ import numpy as np
 
 from peri_cg.coarsening.selection import Selection, nearest_retained, on_lattice, retained_among
 from peri_cg.linalg import petsc
+from peri_cg.model import pieces
 from peri_cg.model.body import Body
 from peri_cg.model.partition import nodes_within
 
@@ -89,3 +94,27 @@ class DistributedSelection(Selection):
                           minlength=len(coarse_nodes))
         self.mpi.Allreduce(MPI.IN_PLACE, out, op=MPI.SUM)
         return out
+
+    def unpinned(self, labels: np.ndarray, nodes: np.ndarray, retained: np.ndarray, dof: int) -> list:
+        mine, kept = nodes[self.owned(nodes)], retained[self.owned(retained)]
+        mine_labels, kept_labels = labels[mine], labels[kept]
+        out = []
+        for piece in np.unique(np.concatenate(self.mpi.allgather(np.unique(mine_labels)))):
+            if not self.pins(self.body.points[kept[kept_labels == piece]], dof):
+                out.append((int(piece), np.concatenate(self.mpi.allgather(mine[mine_labels == piece]))))
+        return out
+
+    def pins(self, points: np.ndarray, dof: int) -> bool:
+        """pieces.pins_rigid_motion of the points held across the ranks (each rank its own rows)."""
+        from mpi4py import MPI
+
+        n = self.mpi.allreduce(len(points))
+        if n == 0:
+            return False
+        centred = points - self.mpi.allreduce(points.sum(axis=0)) / n
+        size = self.mpi.allreduce(float(np.abs(centred).max()) if len(points) else 0.0, op=MPI.MAX)
+        R = pieces.rigid_modes_matrix(centred / size if size > 0 else centred, dof, centre=np.zeros(points.shape[1]))
+        scale = max(1.0, self.mpi.allreduce(float(np.abs(R).max()) if len(R) else 0.0, op=MPI.MAX))
+        factor = np.linalg.qr(R / scale, mode="r") if len(R) else np.zeros((0, R.shape[1]))
+        stacked = np.concatenate(self.mpi.allgather(factor))
+        return pieces.spans_rigid_modes(np.linalg.svd(stacked, compute_uv=False), self.body.dim, dof)

@@ -97,8 +97,9 @@ def aggregate_volumes(points_fine: np.ndarray, volumes_fine: np.ndarray, fine_no
 
 class Selection:
     """The rules of this module for a body, on one process: `retained` (the nodes of level m
-    among those of level m-1) and `aggregate` (volumes or masses of level m-1 to level m's
-    nearest node). coarsening/distributed_selection.py has the same two across MPI ranks."""
+    among those of level m-1), `unpinned` (the pieces they leave loose) and `aggregate` (volumes
+    or masses of level m-1 to level m's nearest node). coarsening/distributed_selection.py has the
+    same three across MPI ranks."""
 
     def __init__(self, body: Body):
         self.body, self.origin = body, body.points.min(axis=0)
@@ -112,6 +113,10 @@ class Selection:
         points = self.body.points[previous]
         chosen = retained_among(points, previous, m, self.body.h, self.origin, self.lattice)
         return previous[chosen | np.isin(previous, keep)]
+
+    def unpinned(self, labels: np.ndarray, nodes: np.ndarray, retained: np.ndarray, dof: int) -> list:
+        """pieces.unpinned: the pieces (label, their nodes) whose rigid motion `retained` does not fix."""
+        return pieces.unpinned(labels, nodes, retained, self.body.points, dof)
 
     def aggregate(self, fine_nodes: np.ndarray, values: np.ndarray, coarse_nodes: np.ndarray, m: int) -> np.ndarray:
         return aggregate_volumes(self.body.points[fine_nodes], values, fine_nodes, coarse_nodes, self.origin,
@@ -147,7 +152,7 @@ def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), 
         below_nodes, below_volumes = out[-1]
         nodes = selection.retained(below_nodes, m, keep)
         if labels is not None:
-            for piece, members in pieces.unpinned(labels, below_nodes, nodes, body.points, dof):
+            for piece, members in selection.unpinned(labels, below_nodes, nodes, dof):
                 if floating == "refuse":
                     whole = np.flatnonzero(labels == piece)
                     raise InputError(f"piece {piece} of the body ({len(whole)} nodes: {whole[:12].tolist()}"

@@ -24,12 +24,13 @@ def components(K, dof: int) -> tuple[int, np.ndarray]:
     return connected_components(as_operator(K).node_graph(dof), directed=False)
 
 
-def rigid_modes_matrix(points: np.ndarray, dof: int) -> np.ndarray:
-    """Rigid motions evaluated at the points, (n dof, n_modes), not orthonormalized."""
+def rigid_modes_matrix(points: np.ndarray, dof: int, centre: np.ndarray | None = None) -> np.ndarray:
+    """Rigid motions evaluated at the points, (n dof, n_modes), not orthonormalized; rotations
+    about `centre` (default: the points' mean)."""
     n, d = points.shape
     if dof == 1:
         return np.ones((n, 1))
-    x = points - points.mean(axis=0)
+    x = points - (points.mean(axis=0) if centre is None else centre)
     modes = []
     for a in range(d):
         t = np.zeros((n, d))
@@ -62,8 +63,13 @@ def pins_rigid_motion(points: np.ndarray, dof: int, dim: int | None = None,
         R = R[np.asarray(constrained).reshape(-1)]
     if R.shape[0] == 0:
         return False
-    s = np.linalg.svd(R / max(1.0, np.abs(R).max()), compute_uv=False)
-    return len(s) >= n_rigid_modes(dim, dof) and s[n_rigid_modes(dim, dof) - 1] > 1e-8 * s[0]
+    return spans_rigid_modes(np.linalg.svd(R / max(1.0, np.abs(R).max()), compute_uv=False), dim, dof)
+
+
+def spans_rigid_modes(singular_values: np.ndarray, dim: int, dof: int) -> bool:
+    """Is the rigid-mode matrix with these singular values (descending) of full rank, to 1e-8?"""
+    k, s = n_rigid_modes(dim, dof), singular_values
+    return len(s) >= k and s[k - 1] > 1e-8 * s[0]
 
 
 def anchors(points: np.ndarray, dof: int) -> np.ndarray:

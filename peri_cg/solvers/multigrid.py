@@ -27,8 +27,9 @@ free-free Galerkin block P_ff^T K_ff P_ff elsewhere (the coarse space of functio
 the constraints). The boundary nodes are on every level (coarsen(keep=problem.nodes_to_keep())).
 
 Distribution. Each P~ is an MPIAIJ whose rows follow the node-range split of the finer level and
-whose columns that of the coarser (petsc.node_range), block size = DOFs per node; the hierarchy
-itself (P, node sets) is replicated on every rank today (issue 12, item 2).
+whose columns that of the coarser (petsc.node_range), block size = DOFs per node. With
+`solve_multigrid` the hierarchy itself (P in scipy, node sets) is replicated on every rank;
+`solve_multigrid_distributed` takes a distributed hierarchy, whose P is an MPIAIJ already.
 
 Options, all under the prefix (default "mg_"); defaults are set in code, the command line wins:
 -mg_ksp_type cg, -mg_ksp_norm_type unpreconditioned (iterations count the true residual: the same

@@ -3,7 +3,8 @@
 Every rank builds only its part of the model: its owned nodes and their ghosts, with the bonds
 among them cut by the cracks (model/partition.py), then the rows of K^0 it owns, and its share of
 every localized level (coarsening/distributed.py, distributed_hierarchy.py). No rank holds all of the bonds, of K^0, of P
-or of K^m; the body's coordinates, volumes and node sets are replicated (O(N) numbers). The
+or of K^m; each rank decides the node selection of its owned nodes (coarsening/distributed_selection.py).
+The body's coordinates and volumes and the levels' node sets are replicated (O(N) numbers). The
 later stages read the hierarchy as any other: ``hierarchy[m]`` is a Level on the distributed K^m.
 """
 from __future__ import annotations
