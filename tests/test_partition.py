@@ -96,6 +96,20 @@ def test_components_find_a_piece_cut_loose(PETSc):
     assert np.array_equal(labels, (body.points[:, 0] > 2.01).astype(int))
 
 
+def test_components_of_many_pieces_and_lone_nodes(PETSc):
+    """Three cracks cut a plate in four strips, one of which snakes across the rank ranges, and two
+    nodes far off have no bonds: the pieces and their numbering by lowest node, on any rank count."""
+    body = pc.grid((4.0, 2.0), 0.25)
+    points = np.concatenate([body.points, [[10.0, 10.0], [-10.0, 5.0]]])
+    body = pc.Body(points, np.full(len(points), 0.0625))
+    cracks = [pc.SegmentCrack((x, -1.0), (x, 3.0)) for x in (1.01, 2.01)] + [pc.SegmentCrack((1.95, 1.01), (5.0, 1.01))]
+    local = partition.local_model(body, 0.76, PETSc.COMM_WORLD, 0.76, cracks)
+    count, labels = partition.components(local, body.n_nodes, PETSc.COMM_WORLD)
+    want_count, want = components(body.n_nodes, pc.cut(body, pc.find_bonds(body, 0.76), cracks))
+    assert count == want_count == 6
+    assert np.array_equal(labels, want)
+
+
 def test_morton_order_gives_compact_ranges():
     """Contiguous ranges of the Morton order of a long plate are compact pieces: on 4 parts the
     ghost layer is smaller than with the lexicographic order's slabs (x fastest: long cuts)."""

@@ -15,8 +15,8 @@ numbers, replicated), never all of its bonds or of K^0:
   and the bond coefficients need the weighted volumes of both ends).
 * `distributed_stiffness`: K^0 as a PETSc Mat from those rows, entry for entry the serial one
   (tests/test_partition.py, 1 to 3 ranks).
-* `components`: the pieces of the body (cracks cut it) from the local bond graphs, without a
-  global bond list.
+* `components`: the pieces of the body (cracks cut it) from the local bond graphs and the
+  pieces' meetings at ghost nodes, without a global bond list.
 """
 from __future__ import annotations
 
@@ -134,18 +134,46 @@ def rigid_nullspace(owned_points: np.ndarray, dof: int, A):
 
 
 def components(local: LocalModel, n_nodes: int, comm) -> tuple[int, np.ndarray]:
-    """(count, label of each node) of the bond graph, on every rank: each rank links the nodes of
-    each connected piece of its own bonds (those with an owned end) in a chain, the chains are
-    gathered (about one edge per local node) and their graph is solved once; the labels are those
-    of `bonds.components` on the whole body (numbered by their lowest node)."""
-    pairs = local.bonds.pairs
-    mine = pairs[(pairs < local.n_owned).any(axis=1)]
-    n_local = len(local.nodes)
-    graph = sp.coo_matrix((np.ones(len(mine)), (mine[:, 0], mine[:, 1])), shape=(n_local, n_local))
+    """(count, label of each node) of the bond graph, on every rank, without a global bond list.
+
+    Each rank finds the pieces of its own bonds (those with an owned end) among its local nodes,
+    and keeps those with an owned node. A piece of one rank meets one of another at a ghost node:
+    each such ghost is sent to its owner, which answers with its own piece holding that node. The
+    graph of these meetings (one edge per bonded ghost, between the ranks' pieces, of which there are
+    a few per rank) is solved on every rank; the labels are numbered by their lowest node, as those
+    of `bonds.components` on the whole body. Only the labels (one int per node) are gathered."""
+    from mpi4py import MPI
+
+    mpi, size, rank = comm.tompi4py(), comm.getSize(), comm.getRank()
+    pairs, owned_count, n_local = local.bonds.pairs, local.n_owned, len(local.nodes)
+    mine = pairs[(pairs < owned_count).any(axis=1)]
+    graph = sp.coo_matrix((np.ones(len(mine), dtype=np.int8), (mine[:, 0], mine[:, 1])), shape=(n_local, n_local))
     _, label = connected_components(graph, directed=False)
-    order = np.lexsort((local.nodes, label))
-    same = label[order][1:] == label[order][:-1]
-    edges = np.stack([local.nodes[order][:-1][same], local.nodes[order][1:][same]], axis=1)
-    edges = np.concatenate(comm.tompi4py().allgather(edges)) if comm.getSize() > 1 else edges
-    whole = sp.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_nodes, n_nodes))
-    return connected_components(whole, directed=False)
+    held, piece = np.unique(label[:owned_count], return_inverse=True)  # this rank's pieces: those with owned nodes
+    compact = np.full(label.max() + 1 if n_local else 0, -1, dtype=np.int64)
+    compact[held] = np.arange(len(held))
+    offset = int(mpi.exscan(len(held)) or 0) if size > 1 else 0
+    total = int(mpi.allreduce(len(held)))
+    lowest = np.full(len(held), n_nodes, dtype=np.int64)  # the lowest owned node of each piece
+    np.minimum.at(lowest, piece, local.nodes[:owned_count])
+    # The meetings: (ghost node, the piece here holding it) to the ghost's owner, who adds its own piece.
+    ghosts = np.arange(owned_count, n_local)
+    ghosts = ghosts[compact[label[ghosts]] >= 0]
+    owner = np.searchsorted(petsc.node_starts(n_nodes, size), local.nodes[ghosts], side="right") - 1
+    outgoing = [(local.nodes[ghosts[owner == r]], offset + compact[label[ghosts[owner == r]]]) for r in range(size)]
+    first = int(local.nodes[0]) if owned_count else 0
+    edges = [np.stack([theirs, offset + piece[nodes - first]], axis=1)
+             for nodes, theirs in (mpi.alltoall(outgoing) if size > 1 else outgoing)]
+    edges = np.concatenate(mpi.allgather(np.concatenate(edges)) if size > 1 else edges)
+    meetings = sp.coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])), shape=(total, total))
+    count, root = connected_components(meetings, directed=False)
+    lowest = np.concatenate(mpi.allgather(lowest)) if size > 1 else lowest
+    root_lowest = np.full(count, n_nodes, dtype=np.int64)
+    np.minimum.at(root_lowest, root, lowest)
+    numbering = np.empty(count, dtype=np.int32)
+    numbering[np.argsort(root_lowest)] = np.arange(count, dtype=np.int32)
+    owned_labels = numbering[root[offset + piece]].astype(np.int32)
+    labels = np.empty(n_nodes, dtype=np.int32)
+    counts = mpi.allgather(owned_count)
+    mpi.Allgatherv(owned_labels, [labels, counts, np.cumsum([0] + counts[:-1]), MPI.INT32_T])
+    return count, labels
