@@ -103,7 +103,8 @@ def test_error_bounds_are_the_same_on_any_rank_count_and_route_and_certify(PETSc
 @pytest.mark.parametrize("name", ["plate-bb-crack", "plate-lps-vc", "block-lps"])
 def test_solutions_and_end_forces_equal_the_serial_ones(PETSc, name):
     """Direct solves on the distributed levels (MUMPS across the ranks) against the serial
-    localized hierarchy's solves: displacements and end forces to 1e-12, and refinement with P."""
+    localized hierarchy's solves: displacements and end forces to 1e-12, and refinement with P
+    (whole, and in a region from the rows of P)."""
     disc, keep = _setup(name)
     body = disc.body
     x = body.points[:, 0]
@@ -126,6 +127,12 @@ def test_solutions_and_end_forces_equal_the_serial_ones(PETSc, name):
             refined = dist.prolong(mine.u.ravel(), m)
             expected = want.u.ravel() if m == 0 else serial[m].transfer.prolong(want.u.ravel())
             assert np.abs(refined - expected).max() <= 1e-12 * scale
+            if m > 0:  # in a region: each rank's own rows of P, gathered
+                region = lambda p: np.linalg.norm(p - p.mean(axis=0), axis=1) < 0.5  # noqa: E731
+                local = dist.refine(mine.u, m, region=region)
+                inside = np.isfinite(local[:, 0])
+                assert 0 < inside.sum() < body.n_nodes
+                assert np.abs(local[inside] - serial.refine(want.u, m, region=region)[inside]).max() <= 1e-12 * scale
 
 
 def test_no_rank_holds_all_of_the_level_zero_model(PETSc):

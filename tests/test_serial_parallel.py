@@ -54,7 +54,8 @@ def test_serial_equals_parallel(serial_reports, tmp_path, name, ranks):
 def test_the_distributed_route_equals_the_replicated_one(tmp_path):
     """plate_distributed_2d (a coarser copy: 1,250 nodes, radius 2): serially it takes the
     replicated route, on 2 and 3 ranks the distributed one, which holds only each rank's rows of
-    K^0 (report "parallel"); the reports agree to 1e-12, error bounds and spectra included. The
+    K^0 (report "parallel"); the reports agree to 1e-12, error bounds, spectra and the refinement at
+    the crack tip included. The
     explicit route = "distributed" on one rank gives the same report too."""
     import tomllib
 
@@ -65,6 +66,7 @@ def test_the_distributed_route_equals_the_replicated_one(tmp_path):
     data["coarsening"]["radius"] = 2
     del data["outputs"]["displacement_figure"]
     data["outputs"]["stability"] = True  # SLEPc spectra of the distributed levels
+    data["outputs"]["refine"] = {"region": {"disc": {"center": [0.7, 0.45], "radius": 0.15}}, "level": 2}  # the crack tip
     scene = tmp_path / "plate_distributed_2d.toml"
     scene.write_text(scene_toml.dumps(data))
     forced = tmp_path / "forced.toml"
@@ -79,6 +81,7 @@ def test_the_distributed_route_equals_the_replicated_one(tmp_path):
         assert report["parallel"]["route"] == "distributed" and len(rows) == ranks
         assert sum(rows) == 2 * report["model"]["nodes"] and (ranks == 1 or max(rows) < sum(rows))
         assert report["levels"][1]["error_bound"] > 0 and report["levels"][2]["stability"]["nullspace_is_rigid"]
+        assert report["refine"]["nodes"] > 30 and report["refine"]["max_rel_displacement_diff"] > 0
         result = agreement.compare(serial, report, 1e-12)
         assert result.compared > 40
         assert result.passed, (ranks, result.summary())
@@ -96,11 +99,13 @@ def test_the_distributed_matrix_free_exact_levels_equal_the_serial_ones(tmp_path
     data["body"]["spacing"] = 0.04
     data["coarsening"] = {"levels": 2, "method": "implicit", "tolerance": 1e-11, "radius": 1}
     del data["outputs"]["displacement_figure"]
+    data["outputs"]["refine"] = {"region": {"disc": {"center": [0.7, 0.45], "radius": 0.15}}, "level": 2}
     scene = tmp_path / "plate_implicit.toml"
     scene.write_text(scene_toml.dumps(data))
     serial, parallel = (agreement.run_scene(scene, tmp_path / f"ranks{n}", n, timeout=300)[0] for n in (1, 2))
     assert parallel["parallel"]["route"] == "distributed" and serial["parallel"]["route"] == "replicated"
     assert parallel["levels"][1]["error_bound"] < 1e-8
+    assert parallel["refine"]["max_rel_displacement_diff"] < 1e-8  # exact S: level 0 back to the solver's tolerance
     result = agreement.compare(serial, parallel, 1e-12)
     assert result.compared > 40 and result.passed, result.summary()
 

@@ -254,7 +254,7 @@ def localized_scene(**outputs) -> dict:
 
 @pytest.mark.parametrize("change, field", [
     (lambda d: d["coarsening"].update(method="exact", radius=None), "coarsening.method"),
-    (lambda d: d["outputs"].update(refine={"region": "right"}), "outputs.refine"),
+    (lambda d: d["outputs"].update(error_vs_runtime=True), "outputs.error_vs_runtime"),
     (lambda d: d["outputs"].update(hierarchy_file=True), "outputs.hierarchy_file"),
     (lambda d: d["outputs"].update(micromodulus_figure={"node": [0.4, 0.2]}), "outputs.micromodulus_figure"),
 ])

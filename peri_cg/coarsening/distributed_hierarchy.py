@@ -58,8 +58,17 @@ class DistributedTransfer:
             return petsc.gather_vector(target)
 
     def rows(self, fine_dofs: np.ndarray) -> np.ndarray:
-        """Rows `fine_dofs` of P, dense, on every rank (gathered: small regions)."""
-        return petsc.gather_matrix(self.P)[np.asarray(fine_dofs)].toarray()
+        """Rows `fine_dofs` of P, dense, on every rank: each rank reads the rows it owns and only
+        those travel (the cost follows the region, not P)."""
+        fine_dofs = np.asarray(fine_dofs, dtype=np.int64)
+        lo, hi = self.P.getOwnershipRange()
+        mine = np.flatnonzero((fine_dofs >= lo) & (fine_dofs < hi))
+        entries = [(i, *self.P.getRow(int(fine_dofs[i]))) for i in mine]
+        out = np.zeros((len(fine_dofs), self.P.getSize()[1]))
+        for part in self.P.getComm().tompi4py().allgather(entries):
+            for i, cols, values in part:
+                out[i, cols] = values
+        return out
 
     def matrix(self) -> np.ndarray:
         return petsc.gather_matrix(self.P).toarray()
