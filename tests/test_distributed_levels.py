@@ -135,6 +135,22 @@ def test_solutions_and_end_forces_equal_the_serial_ones(PETSc, name):
                 assert np.abs(local[inside] - serial.refine(want.u, m, region=region)[inside]).max() <= 1e-12 * scale
 
 
+def test_micromodulus_rows_equal_the_serial_ones(PETSc):
+    """C^m(x, .) of a node (the micromodulus figure's rows) from the distributed levels against
+    the serial localized hierarchy, every level, to 1e-12 of the row's largest block."""
+    disc, keep = _setup("plate-bb-crack")
+    x0 = int(np.argmin(np.linalg.norm(disc.body.points - [1.0, 1.0], axis=1)))
+    keep = np.union1d(keep, [x0])
+    serial = _serial(disc, keep, 2, 2, 1)
+    with coarsen_distributed(disc, PETSc.COMM_WORLD, 2, keep, radius=2, group=1, certify=False) as dist:
+        for m in range(3):
+            x = int(serial[m].local([x0])[0])
+            want, have = serial[m].micromodulus(x), dist[m].micromodulus(x)
+            assert np.abs(have - want).max() <= 1e-12 * np.abs(want).max(), m
+        assert all(np.array_equal(np.isnan(a), np.isnan(b)) for a, b in zip(dist.log_micromodulus(x0),
+                                                                              serial.log_micromodulus(x0)))
+
+
 def test_no_rank_holds_all_of_the_level_zero_model(PETSc):
     """On several ranks each local model is a part of the body (ghosts included) and K^0's rows
     are split; serially the local model is the body."""

@@ -67,6 +67,7 @@ def test_the_distributed_route_equals_the_replicated_one(tmp_path):
     del data["outputs"]["displacement_figure"]
     data["outputs"]["stability"] = True  # SLEPc spectra of the distributed levels
     data["outputs"]["refine"] = {"region": {"disc": {"center": [0.7, 0.45], "radius": 0.15}}, "level": 2}  # the crack tip
+    data["outputs"]["micromodulus_figure"] = {"node": [1.0, 0.5]}
     scene = tmp_path / "plate_distributed_2d.toml"
     scene.write_text(scene_toml.dumps(data))
     forced = tmp_path / "forced.toml"
@@ -82,6 +83,7 @@ def test_the_distributed_route_equals_the_replicated_one(tmp_path):
         assert sum(rows) == 2 * report["model"]["nodes"] and (ranks == 1 or max(rows) < sum(rows))
         assert report["levels"][1]["error_bound"] > 0 and report["levels"][2]["stability"]["nullspace_is_rigid"]
         assert report["refine"]["nodes"] > 30 and report["refine"]["max_rel_displacement_diff"] > 0
+        assert "micromodulus.png" in report["files"]
         result = agreement.compare(serial, report, 1e-12)
         assert result.compared > 40
         assert result.passed, (ranks, result.summary())

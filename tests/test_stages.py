@@ -256,7 +256,6 @@ def localized_scene(**outputs) -> dict:
     (lambda d: d["coarsening"].update(method="exact", radius=None), "coarsening.method"),
     (lambda d: d["outputs"].update(error_vs_runtime=True), "outputs.error_vs_runtime"),
     (lambda d: d["outputs"].update(hierarchy_file=True), "outputs.hierarchy_file"),
-    (lambda d: d["outputs"].update(micromodulus_figure={"node": [0.4, 0.2]}), "outputs.micromodulus_figure"),
 ])
 def test_auto_takes_the_distributed_route_on_several_ranks_unless_the_scene_needs_the_other(change, field):
     """"auto": distributed on 2 ranks for a localized scene at a fixed radius; each output or

@@ -142,8 +142,7 @@ def blockers(scene: Scene, plan: Plan) -> list[str]:
     if plan.levels > 0 and method not in ("localized", "implicit"):
         out.append(f"coarsening.method = {method!r} builds every level on each rank (the distributed route coarsens "
                    f"with method 'localized' or 'implicit')")
-    replicated_only = {"outputs.micromodulus_figure": plan.micromodulus_node is not None,
-                       "outputs.error_vs_runtime": plan.error_vs_runtime,
+    replicated_only = {"outputs.error_vs_runtime": plan.error_vs_runtime,
                        "outputs.hierarchy_file": plan.hierarchy_file,
                        "[dynamics]": plan.dynamics is not None}
     for field, wanted in replicated_only.items():
