@@ -38,10 +38,10 @@ import time
 from typing import Sequence
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from peri_cg.coarsening.interpolation import first_guess
 from peri_cg.coarsening.localized import DEFAULT_RADIUS, Builder, Localized, certificate
+from peri_cg.coarsening.selection import nearest_retained
 from peri_cg.linalg import petsc
 from peri_cg.linalg.bounds import certified_lambda_min_mat, extreme_eigenvalue, norm_upper_mat
 from peri_cg.model.assembly import StiffnessParts, stiffness, stiffness_parts
@@ -94,17 +94,24 @@ def patch_reach(disc: Discretization, m: int, radius: int, group: int) -> float:
     return to_centre + beyond + disc.stencil()
 
 
-def owned_terms(parts: StiffnessParts, body: Body, cell: float, group: int, comm) -> np.ndarray:
+def owned_terms(parts: StiffnessParts, local: partition.LocalModel, body: Body, cell: float, group: int,
+                comm) -> np.ndarray:
     """Rows of the local parts that this rank handles: the terms of the groups (cells of `group`
-    level-m cells, as in Builder.correction) whose centre's nearest node it owns. Every term has
-    one group and every group one rank, so each group's corrector is computed once, by one rank,
-    exactly as in the serial method."""
+    level-m cells, as in Builder.correction) whose centre's nearest node it owns (ties to the lower
+    node index). Every term has one group and every group one rank, so each group's corrector is
+    computed once, by one rank, exactly as in the serial method.
+
+    The nearest node is looked for among the local nodes only. A group with a local term has a
+    local node within `to_centre` of patch_reach of its centre, so whichever node is found is
+    that close, and every node closer lies within twice that of it: inside the local model, whose
+    reach is more than twice `to_centre`. So the local search finds the body's nearest node, and
+    no rank builds a search tree of the whole body."""
     size = cell * group
     origin = body.points.min(axis=0)
     index = np.floor((parts.centres - origin) / size)
     cells, inverse = np.unique(index, axis=0, return_inverse=True)
-    _, nearest = cKDTree(body.points).query(origin + (cells + 0.5) * size)
-    owner = np.searchsorted(petsc.node_starts(body.n_nodes, comm.getSize())[1:-1], nearest, side="right")
+    near, _ = nearest_retained((cells + 0.5) * size, local.body.points - origin, local.nodes, 1e-7 * body.h)
+    owner = np.searchsorted(petsc.node_starts(body.n_nodes, comm.getSize())[1:-1], local.nodes[near], side="right")
     return np.flatnonzero(owner[inverse.ravel()] == comm.getRank())
 
 
@@ -123,7 +130,7 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
     def correctors():  # this rank's groups, on its local model: no communication
         K_local = stiffness(local.body, local.bonds, disc.materials, disc.mixing)
         parts = stiffness_parts(local.body, local.bonds, disc.materials, disc.mixing)
-        mine = owned_terms(parts, body, body.h * 2**m, group, comm)
+        mine = owned_terms(parts, local, body, body.h * 2**m, group, comm)
         parts = StiffnessParts(parts.H[mine], parts.s[mine], parts.centres[mine])
         coarse_of = np.full(body.n_nodes, -1, dtype=np.int64)
         coarse_of[nodes] = np.arange(len(nodes))
