@@ -135,6 +135,27 @@ def test_solutions_and_end_forces_equal_the_serial_ones(PETSc, name):
                 assert np.abs(local[inside] - serial.refine(want.u, m, region=region)[inside]).max() <= 1e-12 * scale
 
 
+@pytest.mark.parametrize("name", ["plate-bb-crack", "block-lps"])
+def test_first_guess_from_the_coarse_nodes_near_each_rank_equals_the_whole_levels(PETSc, name):
+    """P_0's weights at each rank's local nodes from the coarse nodes near them only
+    (distributed.local_weights) equal those from the whole level: the nearest coarse nodes, ties
+    (equidistant on the lattice) to the lower index, are the same."""
+    from peri_cg.coarsening.distributed import local_weights, patch_reach
+    from peri_cg.coarsening.interpolation import TIE, linear_weights
+    from peri_cg.coarsening.selection import level_nodes
+
+    disc, keep = _setup(name)
+    body = disc.body
+    for m in (1, 2):
+        nodes = level_nodes(body, m, keep)[m][0]
+        local = disc.local(PETSc.COMM_WORLD, patch_reach(disc, m, 1, 1))
+        whole = linear_weights(body.points[nodes], local.body.points, TIE * body.h)
+        near = local_weights(body, nodes, local, m)
+        assert near.shape == whole.shape
+        assert abs(near - whole).max() <= 1e-14, m
+        assert near.nnz == whole.nnz
+
+
 def test_micromodulus_rows_equal_the_serial_ones(PETSc):
     """C^m(x, .) of a node (the micromodulus figure's rows) from the distributed levels against
     the serial localized hierarchy, every level, to 1e-12 of the row's largest block."""

@@ -195,3 +195,26 @@ def test_error_vs_runtime_output(tmp_path, PETSc):
         bounds = [r["error_bound"] for r in local]
         assert all(b >= c * (1 - 1e-9) for b, c in zip(bounds, bounds[1:])) and bounds[-1] <= 1e-10
         assert local[-1]["rel_end_force_diff"] <= 1e-8
+
+
+def test_the_first_guess_breaks_ties_by_index_not_by_the_search_tree():
+    """Equidistant coarse nodes (a lattice's, around a fine node) go to the lower positions, for
+    any order the tree was built in and any coarse set that holds them: the first guess's weights
+    depend only on the coarse nodes near each fine node (what the distributed route relies on)."""
+    from scipy.spatial import cKDTree
+
+    from peri_cg.coarsening.interpolation import linear_weights, nearest
+
+    ring = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0], [0.7071067811865476, 0.7071067811865476]])
+    for leafsize in (1, 16):
+        for order in (np.arange(5), np.array([3, 2, 1, 0, 4])):
+            distance, index, looked = nearest(cKDTree(ring[order], leafsize=leafsize), np.zeros((1, 2)), 2, 1e-9)
+            assert np.allclose(distance, 1.0) and index.tolist() == [[0, 1]] and looked == pytest.approx(1.0)
+    # A coarse lattice and a fine one: the weights from all of it and from the part near a region.
+    coarse = pc.grid((2.0, 1.0), 0.2).points
+    fine = pc.grid((2.0, 1.0), 0.1).points
+    region = fine[np.linalg.norm(fine - [0.7, 0.5], axis=1) < 0.3]
+    near = np.flatnonzero(np.linalg.norm(coarse - [0.7, 0.5], axis=1) < 1.0)
+    whole = linear_weights(coarse, region, 1e-8)
+    part = linear_weights(coarse[near], region, 1e-8)
+    assert abs(whole[:, near] - part).max() <= 1e-14 and whole[:, near].nnz == whole.nnz

@@ -38,8 +38,9 @@ import time
 from typing import Sequence
 
 import numpy as np
+import scipy.sparse as sp
 
-from peri_cg.coarsening.interpolation import first_guess
+from peri_cg.coarsening.interpolation import TIE, linear_weights_near, with_identity_rows
 from peri_cg.coarsening.localized import DEFAULT_RADIUS, Builder, Localized, certificate
 from peri_cg.coarsening.selection import nearest_retained
 from peri_cg.linalg import petsc
@@ -94,6 +95,25 @@ def patch_reach(disc: Discretization, m: int, radius: int, group: int) -> float:
     return to_centre + beyond + disc.stencil()
 
 
+def local_weights(body: Body, nodes: np.ndarray, local: partition.LocalModel, m: int):
+    """The first guess's node weights (interpolation.linear_weights) at the local nodes, from the
+    level-m nodes near them only: the coarse nodes within a reach of the local nodes, the reach
+    doubled until it covers every coarse node the weights looked at (then they are the serial
+    ones). Columns: positions in `nodes`. No rank searches the whole level, except in 1D, where a
+    node between two coarse nodes far apart would be extrapolated from one side: there the whole
+    level is used (a bar's coarse nodes are few)."""
+    reach = 2.0 ** (m + 1) * body.h * np.sqrt(body.dim)
+    while True:
+        near = (np.arange(len(nodes)) if body.dim == 1 else
+                partition.nodes_within(body.points[nodes], local.body.points, reach))
+        weights, looked = linear_weights_near(body.points[nodes[near]], local.body.points, TIE * body.h)
+        if looked <= reach or len(near) == len(nodes):
+            break
+        reach *= 2
+    weights = weights.tocsr()
+    return sp.csr_matrix((weights.data, near[weights.indices], weights.indptr), shape=(weights.shape[0], len(nodes)))
+
+
 def owned_terms(parts: StiffnessParts, local: partition.LocalModel, body: Body, cell: float, group: int,
                 comm) -> np.ndarray:
     """Rows of the local parts that this rank handles: the terms of the groups (cells of `group`
@@ -137,7 +157,7 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
         kept_nodes = np.flatnonzero(coarse_of[local.nodes] >= 0)
         kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
         kept_columns = (dof * coarse_of[local.nodes[kept_nodes]][:, None] + np.arange(dof)).ravel()
-        P0 = first_guess(body.points[nodes], local.body.points, kept, kept_columns, dof)
+        P0 = with_identity_rows(local_weights(body, nodes, local, m), kept, kept_columns, dof)
         builder = Builder(K_local, local.body.points, kept, P0, parts, body.h * 2**m, body.points.min(axis=0), m, dof)
         return P0, builder.correction(radius, group)
 

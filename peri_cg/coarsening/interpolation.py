@@ -12,6 +12,11 @@ p, so P_0 carries translations and (linearized) rotations exactly: P_0 r^coarse 
 rigid motion r. (Barycentric weights of a Delaunay triangulation do the same but fail on the
 degenerate, zero-volume simplices that a regular lattice gives in 3D.) A fine node that is a
 coarse node gets weight 1 on itself.
+
+The nearest coarse nodes are chosen with ties (distances within `tie`, as on a lattice) going to
+the lower coarse position, not to whatever a search tree returns first: so the weights depend on
+the coarse set near each fine node only, and a rank that holds the coarse nodes near its own
+region computes the serial weights (`linear_weights_near` reports how far it looked).
 """
 from __future__ import annotations
 
@@ -21,23 +26,35 @@ from scipy.spatial import cKDTree
 
 
 CONDITION_LIMIT = 1e8
+TIE = 1e-7  # distances to coarse nodes closer than TIE h are ties (the callers' h: the body's spacing)
 
 
-def linear_weights(coarse: np.ndarray, fine: np.ndarray) -> sp.csr_matrix:
-    """(n_fine, n_coarse) interpolation weights; rows sum to 1 and reproduce linear fields."""
+def linear_weights(coarse: np.ndarray, fine: np.ndarray, tie: float | None = None) -> sp.csr_matrix:
+    """(n_fine, n_coarse) interpolation weights; rows sum to 1 and reproduce linear fields. `tie`:
+    distances closer than this are ties (default 1e-9 of the coarse set's extent)."""
+    return linear_weights_near(coarse, fine, tie)[0]
+
+
+def linear_weights_near(coarse: np.ndarray, fine: np.ndarray, tie: float | None = None) -> tuple[sp.csr_matrix, float]:
+    """(`linear_weights`, the largest distance from a fine node at which a coarse node was looked
+    at): any coarse set holding every coarse node within that distance of each fine node gives the
+    same weights."""
     coarse, fine = np.asarray(coarse, dtype=float), np.asarray(fine, dtype=float)
     origin = coarse.min(axis=0)  # exact to round-off of the body's size, not of its position
     coarse, fine = coarse - origin, fine - origin
     d = coarse.shape[1]
     if d == 1:
         return _interval_weights(coarse[:, 0], fine[:, 0])
+    tie = 1e-9 * float(np.ptp(coarse, axis=0).max()) if tie is None else tie
     tree = cKDTree(coarse)
-    rows, todo, n = [], np.arange(len(fine)), 2**d
+    rows, todo, n, looked = [], np.arange(len(fine)), 2**d, 0.0
     while len(todo):
         n = min(n, len(coarse))
-        W = _mls_weights(tree, coarse, fine[todo], n)
+        distance, index, examined = nearest(tree, fine[todo], n, tie)
+        looked = max(looked, examined)
+        W = _mls_weights(coarse, fine[todo], distance, index)
         ok = ~np.isnan(W).any(axis=1)
-        rows.append((todo[ok], tree.query(fine[todo[ok]], k=n)[1].reshape(int(ok.sum()), n), W[ok]))
+        rows.append((todo[ok], index[ok], W[ok]))
         todo = todo[~ok]
         if len(todo) and n == len(coarse):
             raise ValueError(f"{len(todo)} fine nodes cannot be interpolated linearly: the coarse nodes lie in a "
@@ -47,13 +64,30 @@ def linear_weights(coarse: np.ndarray, fine: np.ndarray) -> sp.csr_matrix:
                          (np.concatenate([np.repeat(r, i.shape[1]) for r, i, _ in rows]),
                           np.concatenate([i.ravel() for _, i, _ in rows]))), shape=(len(fine), len(coarse)))
     out.eliminate_zeros()
-    return out
+    return out, looked
 
 
-def _mls_weights(tree: cKDTree, coarse: np.ndarray, fine: np.ndarray, n: int) -> np.ndarray:
-    """(n_fine, n) degree-one moving-least-squares weights on the n nearest coarse nodes; a row of
-    NaN where those nodes do not span the space (moment matrix condition above CONDITION_LIMIT)."""
-    distance, index = tree.query(fine, k=n)
+def nearest(tree: cKDTree, fine: np.ndarray, n: int, tie: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(distances, positions) of the n nearest coarse nodes of each fine point, (n_fine, n), ties
+    to the lower position; and the largest distance looked at. More candidates are taken while
+    the n-th one's ties may reach past the last one taken."""
+    total = tree.n
+    k = min(2 * n, total)
+    while True:
+        distance, index = tree.query(fine, k=k)
+        distance, index = distance.reshape(len(fine), k), index.reshape(len(fine), k)
+        group = np.concatenate([np.zeros((len(fine), 1)), np.cumsum(np.diff(distance, axis=1) > tie, axis=1)], axis=1)
+        if k == total or not np.any(group[:, n - 1] == group[:, k - 1]):
+            break
+        k = min(2 * k, total)
+    order = np.lexsort((index, group))[:, :n]
+    looked = float(distance[:, -1].max()) if len(fine) else 0.0
+    return np.take_along_axis(distance, order, axis=1), np.take_along_axis(index, order, axis=1), looked
+
+
+def _mls_weights(coarse: np.ndarray, fine: np.ndarray, distance: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """(n_fine, n) degree-one moving-least-squares weights on the given nearest coarse nodes; a row
+    of NaN where those nodes do not span the space (moment matrix condition above CONDITION_LIMIT)."""
     r2 = np.maximum(distance[:, :1], distance[:, -1:] * 1e-3) ** 2
     phi = 1.0 / (1.0 + distance**2 / r2) ** 2
     A = np.concatenate([np.ones(index.shape + (1,)), coarse[index] - fine[:, None, :]], axis=2)  # (m, n, d+1)
@@ -69,7 +103,7 @@ def _mls_weights(tree: cKDTree, coarse: np.ndarray, fine: np.ndarray, n: int) ->
     return W
 
 
-def _interval_weights(coarse: np.ndarray, fine: np.ndarray) -> sp.csr_matrix:
+def _interval_weights(coarse: np.ndarray, fine: np.ndarray) -> tuple[sp.csr_matrix, float]:
     order = np.argsort(coarse)
     x = coarse[order]
     right = np.clip(np.searchsorted(x, fine), 1, len(x) - 1)
@@ -79,7 +113,8 @@ def _interval_weights(coarse: np.ndarray, fine: np.ndarray) -> sp.csr_matrix:
     W = sp.csr_matrix((np.column_stack([1.0 - t, t]).ravel(), (rows, order[np.column_stack([left, right]).ravel()])),
                       shape=(len(fine), len(coarse)))
     W.eliminate_zeros()
-    return W
+    looked = float(np.maximum(np.abs(fine - x[left]), np.abs(fine - x[right])).max()) if len(fine) else 0.0
+    return W, looked
 
 
 def expand(W: sp.spmatrix, dof: int) -> sp.csr_matrix:
@@ -88,11 +123,16 @@ def expand(W: sp.spmatrix, dof: int) -> sp.csr_matrix:
 
 
 def first_guess(coarse_points: np.ndarray, points: np.ndarray, kept: np.ndarray, kept_columns: np.ndarray,
-                dof: int) -> sp.csr_matrix:
+                dof: int, tie: float | None = None) -> sp.csr_matrix:
     """P_0: linear interpolation from the level-m nodes at `coarse_points` to `points`, with exact
     identity rows at the retained DOFs `kept` (column `kept_columns`; the interpolation gives them
     up to round-off). Columns: the level-m DOFs."""
-    interpolated = expand(linear_weights(coarse_points, points), dof)
+    return with_identity_rows(linear_weights(coarse_points, points, tie), kept, kept_columns, dof)
+
+
+def with_identity_rows(weights: sp.csr_matrix, kept: np.ndarray, kept_columns: np.ndarray, dof: int) -> sp.csr_matrix:
+    """`first_guess` from node weights (n_points, n_coarse): expanded to DOFs, identity rows at `kept`."""
+    interpolated = expand(weights, dof)
     is_free = np.ones(interpolated.shape[0])
     is_free[kept] = 0.0
     identity = sp.csr_matrix((np.ones(len(kept)), (kept, kept_columns)), shape=interpolated.shape)

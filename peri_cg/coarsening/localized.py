@@ -48,7 +48,7 @@ from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from peri_cg.coarsening.base import Coarsener, LevelBuild
-from peri_cg.coarsening.interpolation import first_guess
+from peri_cg.coarsening.interpolation import TIE, first_guess
 from peri_cg.coarsening.patches import (BATCH_ENTRIES, DENSE_PATCH, PatchFactors, assemble_triplets, cell_keys,
                                         gather_rows, row_entries)
 from peri_cg.errors import InputError
@@ -200,7 +200,7 @@ class Builder:
         level0, coarse = hierarchy.levels[0], hierarchy.levels[m]
         body = hierarchy.body
         kept = level0.dofs(coarse.nodes)
-        P0 = first_guess(body.points[coarse.nodes], body.points, kept, np.arange(len(kept)), level0.dof)
+        P0 = first_guess(body.points[coarse.nodes], body.points, kept, np.arange(len(kept)), level0.dof, TIE * body.h)
         return cls(sp.csr_matrix(level0.operator.array), body.points, kept, P0, hierarchy.parts,
                    body.h * 2**m, body.points.min(axis=0), m, level0.dof)
 
