@@ -218,3 +218,49 @@ def test_the_first_guess_breaks_ties_by_index_not_by_the_search_tree():
     whole = linear_weights(coarse, region, 1e-8)
     part = linear_weights(coarse[near], region, 1e-8)
     assert abs(whole[:, near] - part).max() <= 1e-14 and whole[:, near].nnz == whole.nnz
+
+
+def test_a_reused_patch_factorization_is_one_of_the_same_matrix_not_of_a_multiple():
+    """The reuse key of the patch factorizations (coarsening/patches.py) holds each row's scale:
+    a block and a multiple of it (a patch inside a stiffer disc) are factored apart, a translate
+    of a block (the same values) is reused."""
+    import scipy.sparse as sp
+
+    from peri_cg.coarsening.patches import PatchFactors
+
+    rng = np.random.default_rng(1)
+    G = rng.standard_normal((6, 6))
+    A = G @ G.T + 6 * np.eye(6)
+    b = rng.standard_normal((6, 2))
+    for block in (A, sp.csr_matrix(A)):
+        factors = PatchFactors()
+        x = factors.solve(block, b)
+        assert np.allclose(factors.solve(1e6 * block, b), x / 1e6, rtol=1e-12)
+        D = np.diag(np.r_[1e6, np.ones(5)])
+        scaled = D @ A @ D if not sp.issparse(block) else sp.csr_matrix(D @ A @ D)  # one stiff row and column
+        assert np.allclose(factors.solve(scaled, b), np.linalg.solve(D @ A @ D, b), rtol=1e-10)
+        again = factors.solve(block.copy(), b)
+        assert factors.hits == 1 and factors.misses == 3 and np.array_equal(again, x)
+
+
+def test_the_localized_level_of_a_stiff_inclusion_does_not_depend_on_the_reuse(monkeypatch):
+    """A plate with a disc 1e6 times stiffer, whose interior patches are multiples of the soft
+    ones: P with the factorizations reused equals P with every patch factored (it was 5e5 off,
+    relative, when the reuse key lacked the scale)."""
+    from peri_cg.coarsening import patches
+
+    body = pc.grid((2.0, 1.0), 1 / 32).with_materials([(pc.Ball((1.0, 0.5), 0.35), 1)])
+    laws = {0: pc.BondBased(youngs_modulus=1.0, plane="stress"), 1: pc.BondBased(youngs_modulus=1e6, plane="stress")}
+    bonds = pc.find_bonds(body, 3.015 / 32)
+    K0, parts = pc.stiffness(body, bonds, laws), stiffness_parts(body, bonds, laws)
+    keep = np.flatnonzero(body.points[:, 0] < 1 / 32)
+
+    def prolongation():
+        h = coarsen(body, K0, 2, 2, keep, "localized", radius=1, parts=parts, build=[1, 2])
+        return [h[m].transfer.matrix() for m in (1, 2)], h.method
+
+    reused, method = prolongation()
+    monkeypatch.setattr(patches, "CACHE_BYTES", 0)
+    fresh, _ = prolongation()
+    for A, B in zip(reused, fresh):
+        assert np.abs(A - B).max() <= 1e-12 * np.abs(B).max()

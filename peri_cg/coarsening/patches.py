@@ -18,10 +18,10 @@ class PatchFactors:
     """Factorizations of patch blocks, reused for every patch with the same matrix.
 
     On a lattice, the interior patches of a level are translates of one another and their blocks of
-    K_ff agree to round-off; the key is the block's structure and its values rounded to 10
-    significant digits, so a translate reuses the factorization (a change of 1e-10 relative in
-    the patch matrix changes a corrector by as much, and the certified bound is computed afterwards
-    from the actual P). A patch that covers the whole body is factored once for all its groups.
+    K_ff agree to round-off; the key (`_key`) is the block's structure and its values, row by row
+    to 10 significant digits, so a translate reuses the factorization (the certified bound is
+    computed afterwards from the actual P). A patch that covers the whole body is factored once
+    for all its groups.
     """
 
     def __init__(self):
@@ -44,16 +44,27 @@ class PatchFactors:
 
     @staticmethod
     def _key(A):
-        """The block's size, pattern and values to 10 digits of its largest (a dense block: its
-        values, zeros included, which carry its pattern)."""
-        if not sp.issparse(A):
-            scale = np.abs(A).max()
-            values = (np.round(A / scale, 10) if scale > 0 else A) + 0.0  # + 0.0: no -0.0
-            return (A.shape[0], hash(values.tobytes()))
-        A.sort_indices()
-        scale = np.abs(A.data).max()
-        values = np.round(A.data / scale, 10) if scale > 0 else A.data
-        return (A.shape[0], hash(A.indptr.tobytes()), hash(A.indices.tobytes()), hash(values.tobytes()))
+        """The block's size, pattern and values, each row's to 10 digits of that row's largest,
+        with those largest to 10 significant digits. Per row, not of the whole block: a block may
+        be another times a factor (a patch inside a stiffer material), and at a stiffness contrast
+        the soft rows' entries lie far below the block's largest. Two blocks share a key only if
+        their diagonally scaled matrices agree to 1e-10, which bounds what a reused factorization
+        changes in a corrector; the contrast does not enter that bound."""
+        if sp.issparse(A):
+            A = sp.csr_matrix(A)
+            A.sort_indices()
+            rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+            largest = np.zeros(A.shape[0])
+            np.maximum.at(largest, rows, np.abs(A.data))
+            scaled = A.data / np.where(largest > 0, largest, 1.0)[rows]
+            pattern = (hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
+        else:
+            largest = np.abs(A).max(axis=1)
+            scaled = A / np.where(largest > 0, largest, 1.0)[:, None]
+            pattern = ()
+        mantissa, exponent = np.frexp(largest)
+        magnitude = np.stack([np.round(mantissa * 2.0**33), exponent]).astype(np.int64)
+        return (A.shape[0], hash(magnitude.tobytes()), hash((np.round(scaled, 10) + 0.0).tobytes())) + pattern  # + 0.0: no -0.0
 
 
 def row_entries(A: sp.csr_matrix, rows: np.ndarray):
