@@ -111,6 +111,33 @@ def test_constrained_dofs_are_carried_by_identity(built):
     assert np.allclose(G[np.ix_(free_c, free_c)], expected, rtol=0, atol=1e-12 * np.abs(expected).max())
 
 
+def test_the_two_level_coarse_operator_is_the_galerkin_product(built, PETSc):
+    """A two-level cycle takes the hierarchy's K^m (constrained rows and columns: the identity) as
+    its coarse operator instead of MatPtAP (solvers/multigrid.use_coarse_operator). That is the
+    Galerkin product P~^T A P~ of the constrained K^0, to round-off; and CG with either takes the
+    same iterations to the same solution."""
+    hierarchy, problem = built
+    fine, coarse = hierarchy.levels[0], hierarchy[1]
+    P = constrained_interpolation(hierarchy, problem, 0, 1)
+    fixed_f, fixed_c = problem.constraints(fine)[0], problem.constraints(coarse)[0]
+    A = sp.lil_matrix(hierarchy[0].K)
+    A[fixed_f, :], A[:, fixed_f] = 0, 0
+    A[fixed_f, fixed_f] = 1.0
+    galerkin = (P.T @ A.tocsr() @ P).toarray()
+    Km = sp.lil_matrix(coarse.operator.array)
+    Km[fixed_c, :], Km[:, fixed_c] = 0, 0
+    Km[fixed_c, fixed_c] = 1.0
+    assert np.abs(Km.toarray() - galerkin).max() <= 1e-12 * np.abs(galerkin).max()
+    mine, stats = solve_multigrid(hierarchy, problem, PETSc.COMM_WORLD, prefix="mgk_", levels=[0, 1])
+    PETSc.Options().setValue("mgg_pc_mg_galerkin", "both")  # PCMG's own PtAP
+    try:
+        theirs, galerkin_stats = solve_multigrid(hierarchy, problem, PETSc.COMM_WORLD, prefix="mgg_", levels=[0, 1])
+    finally:
+        PETSc.Options().delValue("mgg_pc_mg_galerkin")
+    assert abs(stats["iterations"] - galerkin_stats["iterations"]) <= 1
+    assert relative(mine.u, theirs.u) <= 1e-9
+
+
 def test_options_under_the_prefix_reach_the_ksp(built, PETSc):
     hierarchy, problem = built
     opts = PETSc.Options()

@@ -242,6 +242,9 @@ def solve_multigrid(hierarchy, problem: Problem, comm, prefix: str = "mg_", leve
     """
     chosen = mg_levels(hierarchy, levels)
     dof = hierarchy.levels[0].dof
+    for m in chosen:
+        hierarchy[m]  # build before the clock starts (the hierarchy's own time)
+    two_level = len(chosen) == 2 and hierarchy[chosen[-1]].operator.kind in ("sparse", "dense", "petsc")
 
     def configure(ksp, A, owned):
         pc = ksp.getPC()
@@ -252,13 +255,38 @@ def solve_multigrid(hierarchy, problem: Problem, comm, prefix: str = "mg_", leve
             P = constrained_interpolation(hierarchy, problem, coarse_to_fine[l], coarse_to_fine[l - 1])
             owned.append(distributed_interpolation(P, dof, comm))
             pc.setMGInterpolation(l, owned[-1])  # the PC keeps its own reference
+        if two_level:
+            use_coarse_operator(pc, A, hierarchy[chosen[-1]], problem, comm, owned)
 
-    for m in chosen:
-        hierarchy[m]  # build before the clock starts (the hierarchy's own time)
     solution, stats = krylov_solve(hierarchy[0], problem, comm, prefix, configure, rtol,
-                                   {"pc_type": "mg", **MG_DEFAULTS})
+                                   {"pc_type": "mg", **MG_DEFAULTS, **({"pc_mg_galerkin": "none"} if two_level else {})})
     stats["levels"] = chosen
     return solution, stats
+
+
+def use_coarse_operator(pc, A, coarse, problem: Problem, comm, owned: list) -> None:
+    """A two-level cycle's coarse operator: the level's stored K^m, its constrained rows and
+    columns replaced by the identity, instead of PETSc's Galerkin product. The two are the same:
+    P^{0<-m} has identity rows at the retained DOFs, constrained ones included, so
+    P~^T A P~ = K^m there and the identity at the constraints; MatPtAP is skipped (on 2 ranks its
+    product data were most of the distributed solve's memory). The finest level's smoother gets
+    the constrained K^0 `A`, which PCMG would otherwise take from the Galerkin set-up."""
+    from petsc4py import PETSc
+
+    from peri_cg.linalg.operator import PetscOperator
+
+    if isinstance(coarse.operator, PetscOperator):
+        Am = coarse.operator.mat.duplicate(copy=True)
+    else:
+        first, stop = pp.node_range(coarse.n_nodes, comm)
+        rows = sp.csr_matrix(coarse.operator.array)[first * coarse.dof:stop * coarse.dof]
+        Am = pp.matrix_from_rows(rows, coarse.n_dofs, coarse.dof, comm)
+    owned.append(Am)
+    fixed = problem.constraints(coarse)[0]
+    lo, hi = Am.getOwnershipRange()
+    Am.zeroRowsColumns(fixed[(fixed >= lo) & (fixed < hi)].astype(PETSc.IntType), diag=1.0)
+    pc.getMGCoarseSolve().setOperators(Am)
+    pc.getMGSmoother(1).setOperators(A)
 
 
 def distributed_constrained_interpolation(hierarchy, problem: Problem, fine: int, coarse: int, comm):
@@ -292,11 +320,7 @@ def solve_multigrid_distributed(hierarchy, problem: Problem, comm, prefix: str =
     hierarchy's own PETSc Mats across the ranks (no rank gathers K^0 or P).
 
     A two-level cycle (levels=[0, m]) takes the hierarchy's K^m as its coarse operator instead of
-    a Galerkin product: P^{0<-m} has identity rows at the retained DOFs, so P~^T A P~ is K^m with
-    its constrained rows and columns replaced by the identity, which is what the coarse level gets
-    (no MatPtAP in the set-up: on 2 ranks its product data were most of the solve's memory)."""
-    from petsc4py import PETSc
-
+    a Galerkin product (`use_coarse_operator`), as `solve_multigrid` does."""
     chosen = mg_levels(hierarchy, levels)
     two_level = len(chosen) == 2
 
@@ -310,14 +334,7 @@ def solve_multigrid_distributed(hierarchy, problem: Problem, comm, prefix: str =
                                                                coarse_to_fine[l - 1], comm))
             pc.setMGInterpolation(l, owned[-1])
         if two_level:
-            coarse = hierarchy[chosen[-1]]
-            fixed = problem.constraints(coarse)[0]
-            Am = coarse.operator.mat.duplicate(copy=True)
-            owned.append(Am)
-            lo, hi = Am.getOwnershipRange()
-            Am.zeroRowsColumns(fixed[(fixed >= lo) & (fixed < hi)].astype(PETSc.IntType), diag=1.0)
-            pc.getMGCoarseSolve().setOperators(Am)
-            pc.getMGSmoother(1).setOperators(A)  # the finest level: the constrained K^0
+            use_coarse_operator(pc, A, hierarchy[chosen[-1]], problem, comm, owned)
 
     defaults = {"pc_type": "mg", **MG_DEFAULTS}
     if two_level:
