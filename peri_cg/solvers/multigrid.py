@@ -275,16 +275,22 @@ def use_coarse_operator(pc, A, coarse, problem: Problem, comm, owned: list) -> N
 
     from peri_cg.linalg.operator import PetscOperator
 
-    if isinstance(coarse.operator, PetscOperator):
+    fixed = problem.constraints(coarse)[0]
+    if isinstance(coarse.operator, PetscOperator):  # distributed: the zeroed entries stay stored
         Am = coarse.operator.mat.duplicate(copy=True)
-    else:
+        lo, hi = Am.getOwnershipRange()
+        Am.zeroRowsColumns(fixed[(fixed >= lo) & (fixed < hi)].astype(PETSc.IntType), diag=1.0)
+    else:  # replicated: this rank's rows, the constrained couplings dropped, not stored as zeros
         first, stop = pp.node_range(coarse.n_nodes, comm)
-        rows = sp.csr_matrix(coarse.operator.array)[first * coarse.dof:stop * coarse.dof]
+        free = np.ones(coarse.n_dofs)
+        free[fixed] = 0.0
+        K = sp.csr_matrix(coarse.operator.array)
+        rows = sp.diags(free[first * coarse.dof:stop * coarse.dof]) @ K[first * coarse.dof:stop * coarse.dof] @ sp.diags(free)
+        identity = sp.csr_matrix(sp.diags(1.0 - free).tocsr()[first * coarse.dof:stop * coarse.dof])
+        rows = sp.csr_matrix(rows + identity)
+        rows.eliminate_zeros()
         Am = pp.matrix_from_rows(rows, coarse.n_dofs, coarse.dof, comm)
     owned.append(Am)
-    fixed = problem.constraints(coarse)[0]
-    lo, hi = Am.getOwnershipRange()
-    Am.zeroRowsColumns(fixed[(fixed >= lo) & (fixed < hi)].astype(PETSc.IntType), diag=1.0)
     pc.getMGCoarseSolve().setOperators(Am)
     pc.getMGSmoother(1).setOperators(A)
 
