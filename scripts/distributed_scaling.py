@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,7 +37,7 @@ import numpy as np
 
 from peri_cg.studies.cost_model import CLUSTER, fit, message_seconds, per_rank, split_by_ranks
 from peri_cg.studies.footprint import Stages, max_op, status
-from scaling import write_between  # noqa: E402  (scripts/scaling.py)
+from scaling import run_worker, write_between  # noqa: E402  (scripts/scaling.py)
 
 BEGIN, END = "<!-- distributed:begin -->", "<!-- distributed:end -->"
 # The coarse levels of each dimension (2D: levels 1-2, radius 1, group 1; 3D: level 1, radius 1,
@@ -129,14 +128,7 @@ def worker(dim: int, n: int, out: str):
 
 def run(dim: int, n: int, ranks: int, folder: str, trim: bool = True) -> dict:
     out = os.path.join(folder, f"distributed_{dim}d_{n}_{ranks}.json")
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", str(dim), str(n), out] + ([] if trim else ["--no-trim"])
-    if ranks > 1:
-        cmd = ["mpiexec", "--oversubscribe", "-n", str(ranks)] + cmd
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMP_NUM_THREADS="1",
-               OPENBLAS_NUM_THREADS="1", MALLOC_MMAP_THRESHOLD_="131072")
-    subprocess.run(cmd, check=True, env=env)
-    with open(out) as f:
-        return json.load(f)
+    return run_worker(__file__, [str(dim), str(n), out] + ([] if trim else ["--no-trim"]), out, ranks)
 
 
 def peak(record: dict) -> float:

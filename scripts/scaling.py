@@ -112,13 +112,20 @@ def worker(dim: int, n: int, out: str):
 
 def run(dim: int, n: int, ranks: int, folder: str) -> dict:
     out = os.path.join(folder, f"scaling_{dim}d_{n}_{ranks}.json")
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", str(dim), str(n), out]
+    return run_worker(__file__, [str(dim), str(n), out], out, ranks)
+
+
+def run_worker(script: str, args: list[str], out: str, ranks: int) -> dict:
+    """Run `script --worker ARGS` in a fresh process (under mpiexec on `ranks` > 1) and return the
+    JSON record it wrote to `out`. One BLAS thread per process (docs/multigrid.md), and large
+    blocks always mmap-ed, so that a freed array leaves the resident set at once and each stage's
+    own peak is its own (glibc otherwise keeps freed memory for the next stage to reuse). Also
+    used by distributed_scaling.py and selection_memory.py."""
+    cmd = [sys.executable, os.path.abspath(script), "--worker"] + args
     if ranks > 1:
         cmd = ["mpiexec", "--oversubscribe", "-n", str(ranks)] + cmd
-    # Large blocks always mmap-ed, so that a freed array leaves the resident set at once and each
-    # stage's own peak is its own (glibc otherwise keeps freed memory for the next stage to reuse).
     env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMP_NUM_THREADS="1",
-               OPENBLAS_NUM_THREADS="1", MALLOC_MMAP_THRESHOLD_="131072")  # see docs/multigrid.md: 1 BLAS thread
+               OPENBLAS_NUM_THREADS="1", MALLOC_MMAP_THRESHOLD_="131072")
     subprocess.run(cmd, check=True, env=env)
     with open(out) as f:
         return json.load(f)

@@ -21,12 +21,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
 
-from scaling import write_between  # noqa: E402  (scripts/scaling.py)
+from scaling import run_worker, write_between  # noqa: E402  (scripts/scaling.py)
 
 BEGIN, END = "<!-- selection_memory:begin -->", "<!-- selection_memory:end -->"
 STAGES = ["pieces", "serial rule", "distributed"]
@@ -70,14 +69,7 @@ def worker(n: int, out: str):
 
 def run(n: int, ranks: int, folder: str) -> dict:
     out = os.path.join(folder, f"selection_{n}_{ranks}.json")
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", str(n), out]
-    if ranks > 1:
-        cmd = ["mpiexec", "--oversubscribe", "-n", str(ranks)] + cmd
-    env = dict(os.environ, OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMP_NUM_THREADS="1",
-               OPENBLAS_NUM_THREADS="1", MALLOC_MMAP_THRESHOLD_="131072")
-    subprocess.run(cmd, check=True, env=env)
-    with open(out) as f:
-        return json.load(f)
+    return run_worker(__file__, [str(n), out], out, ranks)
 
 
 def table(results: list[dict]) -> str:

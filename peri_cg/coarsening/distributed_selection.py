@@ -35,9 +35,8 @@ from peri_cg.model.partition import nodes_within
 
 
 def members(subset: np.ndarray, candidates: np.ndarray) -> np.ndarray:
-    """The candidates (sorted) that are in `subset` (sorted)."""
-    at = np.minimum(np.searchsorted(subset, candidates), max(len(subset) - 1, 0))
-    return candidates[subset[at] == candidates] if len(subset) else candidates[:0]
+    """The candidates that are in `subset` (both without repeats), in the candidates' order."""
+    return candidates[np.isin(candidates, subset, assume_unique=True)]
 
 
 class DistributedSelection(Selection):
@@ -51,16 +50,16 @@ class DistributedSelection(Selection):
 
         self.lattice = bool(self.mpi.allreduce(on_lattice(body.points[self.first:self.stop], self.origin, body.h),
                                                op=MPI.LAND))
-        self._near: dict[float, np.ndarray] = {}
+        self._near: tuple[float, np.ndarray] | None = None  # the last reach asked, and its nodes
 
     def near(self, reach: float) -> np.ndarray:
         """The owned nodes and every node within `reach` of one (global indices, sorted)."""
-        if reach not in self._near:
-            owned = np.arange(self.first, self.stop)
+        if self._near is None or self._near[0] != reach:
+            nodes = np.arange(self.first, self.stop)
             if self.comm.getSize() > 1:
-                owned = np.union1d(owned, nodes_within(self.body.points, self.body.points[self.first:self.stop], reach))
-            self._near = {reach: owned}  # one reach at a time: the last asked
-        return self._near[reach]
+                nodes = np.union1d(nodes, nodes_within(self.body.points, self.body.points[self.first:self.stop], reach))
+            self._near = (reach, nodes)
+        return self._near[1]
 
     def diagonal(self, m: int) -> float:
         """The diagonal of a cell of level m (size 2^m h)."""
