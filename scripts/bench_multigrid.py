@@ -2,13 +2,13 @@
 
     .venv/bin/python scripts/bench_multigrid.py [--quick] [--write docs/multigrid.md]
 
-(a) peri_cg's hierarchy as PCMG (solvers/multigrid.py: localized levels at radius 1 and 2, without
-    the error certificate), (b) PETSc GAMG with the rigid-body near-nullspace, (c) hypre BoomerAMG
+(a) peri_cg's hierarchy as PCMG (solvers/multigrid.py): localized levels at radius 1 and 2, without
+    the error certificate, and smoothed levels (coarsening/smoothed.py, 0 or 1 Jacobi step), (b) PETSc GAMG with the rigid-body near-nullspace, (c) hypre BoomerAMG
     with nodal coarsening and vector interpolation from the rigid modes, (d) pyamg smoothed and
     root-node aggregation (B = rigid modes, BSR blocks of one node) inside the same PETSc CG.
 Every method runs the same CG, stopped at a true (unpreconditioned) relative residual of 1e-10,
-and its solution is compared with MUMPS's direct one. "build" is the hierarchy's own (patch solves
-and P^T K P in scipy), "setup" the PC set-up inside PETSc (Galerkin PtAP, smoothers, coarse MUMPS
+and its solution is compared with MUMPS's direct one. "build" is the hierarchy's own (node selection, first guess,
+patch solves or smoothing, and P^T K P in scipy), "setup" the PC set-up inside PETSc (Galerkin PtAP, smoothers, coarse MUMPS
 for PCMG), "total" = build + setup + solve. Operator complexity: sum of the nonzeros of all levels'
 operators over those of level 0 (hypre's own figure, from its statistics print-out).
 """
@@ -34,6 +34,7 @@ import peri_cg as pc  # noqa: E402
 from peri_cg import examples  # noqa: E402
 from peri_cg.app.environment import blas_kernel  # noqa: E402
 from peri_cg.coarsening import coarsen  # noqa: E402
+from peri_cg.coarsening.smoothed import Smoothed  # noqa: E402
 from peri_cg.model.assembly import rigid_body_modes, stiffness_parts  # noqa: E402
 from peri_cg.solvers.multigrid import PreconditionerLocalized, krylov_solve, solve_multigrid  # noqa: E402
 from peri_cg.solvers.problem import solve  # noqa: E402
@@ -127,16 +128,28 @@ def captured(fn):
         return result, out.read()
 
 
-# peri_cg variants: (radius, group, PCMG levels). Level m is built from level 0 alone, so a two-level
-# cycle [0, 2] never builds level 1.
-VARIANTS = {2: [(1, None, [0, 2]), (2, None, [0, 2]), (1, 2, [0, 1, 2])], 3: [(1, 2, [0, 1]), (1, None, [0, 2])]}
+# peri_cg variants: (label, method, PCMG levels, largest DOFs). Level m is built from level 0 alone,
+# so a two-level cycle [0, 2] never builds level 1. The localized patch solves take minutes beyond
+# 20k DOFs except the first of each dimension; in 3D level 2 only from 10k DOFs (below, it has too
+# few nodes to be a coarse level).
+def localized(radius, group=None):
+    return f"PCMG r={radius}{f' g={group}' if group else ''}", PreconditionerLocalized(radius=radius, group=group)
+
+
+def smoothed(sweeps):
+    return f"PCMG smoothed s={sweeps}", Smoothed(sweeps)
+
+
+EVERY = float("inf")
+VARIANTS = {2: [(localized(1), [0, 2], EVERY), (localized(2), [0, 2], 20000), (localized(1, 2), [0, 1, 2], 20000),
+                (smoothed(0), [0, 2], EVERY), (smoothed(1), [0, 2], EVERY), (smoothed(0), [0, 1], EVERY)],
+            3: [(localized(1, 2), [0, 1], 20000), (localized(1), [0, 2], 20000),
+                (smoothed(0), [0, 1], EVERY), (smoothed(1), [0, 1], EVERY), (smoothed(0), [0, 2], EVERY)]}
 
 
 def variants_for(dim: int, dofs: int) -> list:
-    """All variants up to 16k DOFs, the first alone beyond (the others take minutes); in 3D level 2
-    only from 10k DOFs (below, it has too few nodes to be a coarse level)."""
-    chosen = VARIANTS[dim] if dofs <= 20000 else VARIANTS[dim][:1]
-    return [v for v in chosen if dim == 2 or v[2][-1] == 1 or dofs >= 10000]
+    return [(label, method, levels) for (label, method), levels, largest in VARIANTS[dim]
+            if dofs <= largest and (dim == 2 or levels[-1] == 1 or dofs >= 10000)]
 
 
 def run_case(name, body, bonds, laws, problem, variants):
@@ -156,13 +169,12 @@ def run_case(name, body, bonds, laws, problem, variants):
               f"solve {stats['solve_seconds']:6.2f}  oc {rows[-1]['oc'] or float('nan'):5.2f}  err {error:.1e}", flush=True)
 
     print(f"{name}: {K0.shape[0]} DOFs, {K0.nnz} nonzeros, direct (MUMPS) {info['direct_s']:.2f} s", flush=True)
-    for radius, group, levels in variants:
+    for label, method, levels in variants:
         t0 = time.perf_counter()
-        h = coarsen(body, K0, dof, levels[-1], problem.nodes_to_keep(), PreconditionerLocalized(radius=radius, group=group),
-                    parts=parts, build=levels[1:])
+        h = coarsen(body, K0, dof, levels[-1], problem.nodes_to_keep(), method, parts=parts, build=levels[1:])
         build = time.perf_counter() - t0
         sol, stats = solve_multigrid(h, problem, COMM, prefix="mg_", levels=levels)
-        record(f"PCMG r={radius}{f' g={group}' if group else ''} {levels}", build, sol, stats)
+        record(f"{label} {levels}", build, sol, stats)
     record("GAMG (rigid nns)", 0.0, *krylov_solve(level0, problem, COMM, "gamg_", gamg))
     (sol, stats), text = captured(lambda: krylov_solve(level0, problem, COMM, "hypre_", hypre,
                                                        defaults=HYPRE))
@@ -188,10 +200,12 @@ def table(info, rows) -> str:
     ours = [r for r in rows if r["method"].startswith("PCMG")]
     fewest, fastest = min(ours, key=lambda r: r["its"]), min(ours, key=total)
     gamg_total = gamg_row["setup"] + gamg_row["solve"]
+    both = [r for r in ours if r["its"] < gamg_row["its"] and total(r) < gamg_total]
     lines += ["", f"Targets vs GAMG ({gamg_row['its']} iterations, {gamg_total:.2f} s): fewer iterations "
               f"{'met' if fewest['its'] < gamg_row['its'] else 'missed'} ({fewest['method']}: {fewest['its']}); "
               f"lower total time {'met' if total(fastest) < gamg_total else 'missed'} ({fastest['method']}: "
-              f"{total(fastest):.2f} s, {total(fastest) / gamg_total:.0f}x GAMG's).", ""]
+              f"{total(fastest):.2f} s, {total(fastest) / gamg_total:.2f}x GAMG's); both by one variant: "
+              f"{', '.join(r['method'] for r in both) or 'none'}.", ""]
     return "\n".join(lines)
 
 

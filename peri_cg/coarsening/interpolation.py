@@ -69,20 +69,24 @@ def linear_weights_near(coarse: np.ndarray, fine: np.ndarray, tie: float | None 
 
 def nearest(tree: cKDTree, fine: np.ndarray, n: int, tie: float) -> tuple[np.ndarray, np.ndarray, float]:
     """(distances, positions) of the n nearest coarse nodes of each fine point, (n_fine, n), ties
-    to the lower position; and the largest distance looked at. More candidates are taken while
-    the n-th one's ties may reach past the last one taken."""
+    to the lower position; and the largest distance looked at. More candidates are taken, for the
+    points that need them, while the n-th one's ties may reach past the last one taken."""
     total = tree.n
     k = min(2 * n, total)
-    while True:
-        distance, index = tree.query(fine, k=k)
-        distance, index = distance.reshape(len(fine), k), index.reshape(len(fine), k)
-        group = np.concatenate([np.zeros((len(fine), 1)), np.cumsum(np.diff(distance, axis=1) > tie, axis=1)], axis=1)
-        if k == total or not np.any(group[:, n - 1] == group[:, k - 1]):
-            break
-        k = min(2 * k, total)
-    order = np.lexsort((index, group))[:, :n]
-    looked = float(distance[:, -1].max()) if len(fine) else 0.0
-    return np.take_along_axis(distance, order, axis=1), np.take_along_axis(index, order, axis=1), looked
+    distance, index = np.empty((len(fine), n)), np.empty((len(fine), n), dtype=np.intp)
+    todo, looked = np.arange(len(fine)), 0.0
+    while len(todo):
+        d, i = tree.query(fine[todo], k=k)
+        d, i = d.reshape(len(todo), k), i.reshape(len(todo), k)
+        group = np.concatenate([np.zeros((len(todo), 1)), np.cumsum(np.diff(d, axis=1) > tie, axis=1)], axis=1)
+        done = np.full(len(todo), True) if k == total else group[:, n - 1] != group[:, k - 1]
+        if done.any():
+            order = np.lexsort((i[done], group[done]))[:, :n]
+            distance[todo[done]] = np.take_along_axis(d[done], order, axis=1)
+            index[todo[done]] = np.take_along_axis(i[done], order, axis=1)
+            looked = max(looked, float(d[done, -1].max()))
+        todo, k = todo[~done], min(2 * k, total)
+    return distance, index, looked
 
 
 def _mls_weights(coarse: np.ndarray, fine: np.ndarray, distance: np.ndarray, index: np.ndarray) -> np.ndarray:
@@ -93,7 +97,8 @@ def _mls_weights(coarse: np.ndarray, fine: np.ndarray, distance: np.ndarray, ind
     A = np.concatenate([np.ones(index.shape + (1,)), coarse[index] - fine[:, None, :]], axis=2)  # (m, n, d+1)
     A[:, :, 1:] /= np.sqrt(r2)[:, None]                   # dimensionless moments (the weights do not change)
     G = np.einsum("mn,mni,mnj->mij", phi, A, A)
-    well = np.linalg.cond(G) < CONDITION_LIMIT
+    eigenvalues = np.linalg.eigvalsh(G)  # G is symmetric: its condition number without an SVD
+    well = eigenvalues[:, 0] * CONDITION_LIMIT > eigenvalues[:, -1]
     e0 = np.zeros(G.shape[1])
     e0[0] = 1.0
     W = np.full(index.shape, np.nan)
