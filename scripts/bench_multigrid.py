@@ -3,14 +3,19 @@
     .venv/bin/python scripts/bench_multigrid.py [--quick] [--write docs/multigrid.md]
 
 (a) peri_cg's hierarchy as PCMG (solvers/multigrid.py): localized levels at radius 1 and 2, without
-    the error certificate, and smoothed levels (coarsening/smoothed.py, 0 or 1 Jacobi step), (b) PETSc GAMG with the rigid-body near-nullspace, (c) hypre BoomerAMG
-    with nodal coarsening and vector interpolation from the rigid modes, (d) pyamg smoothed and
-    root-node aggregation (B = rigid modes, BSR blocks of one node) inside the same PETSc CG.
-Every method runs the same CG, stopped at a true (unpreconditioned) relative residual of 1e-10,
-and its solution is compared with MUMPS's direct one. "build" is the hierarchy's own (node selection, first guess,
-patch solves or smoothing, and P^T K P in scipy), "setup" the PC set-up inside PETSc (Galerkin PtAP, smoothers, coarse MUMPS
-for PCMG), "total" = build + setup + solve. Operator complexity: sum of the nonzeros of all levels'
-operators over those of level 0 (hypre's own figure, from its statistics print-out).
+    the error certificate, and smoothed levels (coarsening/smoothed.py, 0 or 1 Jacobi step), with
+    one SSOR sweep as smoother (and, on one row per case, Chebyshev/Jacobi, the earlier default),
+(b) PETSc GAMG with the rigid-body near-nullspace (its default smoother: with SSOR its set-up failed
+    on these systems, a zero pivot),
+(c) hypre BoomerAMG with nodal coarsening and vector interpolation from the rigid modes,
+(d) pyamg smoothed and root-node aggregation (B = rigid modes, BSR blocks of one node) inside the
+    same PETSc CG.
+Every method runs the same CG, stopped at a true (unpreconditioned) relative residual of 1e-10, and
+its solution is compared with MUMPS's direct one. "build" is the hierarchy's own (node selection,
+first guess, patch solves or smoothing, and P^T K P in scipy), "setup" the PC set-up inside PETSc
+(Galerkin PtAP, smoothers, coarse MUMPS for PCMG), "total" = build + setup + solve. Operator
+complexity: sum of the nonzeros of all levels' operators over those of level 0 (hypre's own figure,
+from its statistics print-out).
 """
 from __future__ import annotations
 
@@ -36,7 +41,8 @@ from peri_cg.app.environment import blas_kernel  # noqa: E402
 from peri_cg.coarsening import coarsen  # noqa: E402
 from peri_cg.coarsening.smoothed import Smoothed  # noqa: E402
 from peri_cg.model.assembly import rigid_body_modes, stiffness_parts  # noqa: E402
-from peri_cg.solvers.multigrid import PreconditionerLocalized, krylov_solve, solve_multigrid  # noqa: E402
+from peri_cg.solvers.multigrid import (PreconditionerLocalized, krylov_solve, option_defaults,  # noqa: E402
+                                       solve_multigrid)
 from peri_cg.solvers.problem import solve  # noqa: E402
 from peri_cg.studies import bodies  # noqa: E402
 from scaling import write_between  # noqa: E402  (scripts/scaling.py)
@@ -141,14 +147,20 @@ def smoothed(sweeps):
 
 
 EVERY = float("inf")
-VARIANTS = {2: [(localized(1), [0, 2], EVERY), (localized(2), [0, 2], 20000), (localized(1, 2), [0, 1, 2], 20000),
-                (smoothed(0), [0, 2], EVERY), (smoothed(1), [0, 2], EVERY), (smoothed(0), [0, 1], EVERY)],
-            3: [(localized(1, 2), [0, 1], 20000), (localized(1), [0, 2], 20000),
-                (smoothed(0), [0, 1], EVERY), (smoothed(1), [0, 1], EVERY), (smoothed(0), [0, 2], EVERY)]}
+# The smoother of solvers/multigrid.py before 2026-12-20 (MG_DEFAULTS now: one SSOR sweep), for comparison.
+CHEBYSHEV = {"mg_levels_ksp_type": "chebyshev", "mg_levels_pc_type": "jacobi", "mg_levels_ksp_max_it": "2"}
+VARIANTS = {2: [(localized(1), [0, 2], EVERY, {}), (localized(2), [0, 2], 20000, {}),
+                (localized(1, 2), [0, 1, 2], 20000, {}), (smoothed(0), [0, 2], EVERY, {}),
+                (smoothed(1), [0, 2], EVERY, {}), (smoothed(0), [0, 1], EVERY, {}),
+                (smoothed(0), [0, 1], EVERY, CHEBYSHEV)],
+            3: [(localized(1, 2), [0, 1], 20000, {}), (localized(1), [0, 2], 20000, {}),
+                (smoothed(0), [0, 1], EVERY, {}), (smoothed(1), [0, 1], EVERY, {}), (smoothed(0), [0, 2], EVERY, {}),
+                (smoothed(0), [0, 1], EVERY, CHEBYSHEV)]}
 
 
 def variants_for(dim: int, dofs: int) -> list:
-    return [(label, method, levels) for (label, method), levels, largest in VARIANTS[dim]
+    return [(label + (" Chebyshev" if options else ""), method, levels, options)
+            for (label, method), levels, largest, options in VARIANTS[dim]
             if dofs <= largest and (dim == 2 or levels[-1] == 1 or dofs >= 10000)]
 
 
@@ -169,11 +181,13 @@ def run_case(name, body, bonds, laws, problem, variants):
               f"solve {stats['solve_seconds']:6.2f}  oc {rows[-1]['oc'] or float('nan'):5.2f}  err {error:.1e}", flush=True)
 
     print(f"{name}: {K0.shape[0]} DOFs, {K0.nnz} nonzeros, direct (MUMPS) {info['direct_s']:.2f} s", flush=True)
-    for label, method, levels in variants:
+    for label, method, levels, options in variants:
         t0 = time.perf_counter()
         h = coarsen(body, K0, dof, levels[-1], problem.nodes_to_keep(), method, parts=parts, build=levels[1:])
         build = time.perf_counter() - t0
-        sol, stats = solve_multigrid(h, problem, COMM, prefix="mg_", levels=levels)
+        prefix = "mgc_" if options else "mg_"
+        with option_defaults(prefix, options):
+            sol, stats = solve_multigrid(h, problem, COMM, prefix=prefix, levels=levels)
         record(f"{label} {levels}", build, sol, stats)
     record("GAMG (rigid nns)", 0.0, *krylov_solve(level0, problem, COMM, "gamg_", gamg))
     (sol, stats), text = captured(lambda: krylov_solve(level0, problem, COMM, "hypre_", hypre,

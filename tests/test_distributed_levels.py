@@ -150,7 +150,7 @@ def test_first_guess_from_the_coarse_nodes_near_each_rank_equals_the_whole_level
         nodes = level_nodes(body, m, keep)[m][0]
         local = disc.local(PETSc.COMM_WORLD, patch_reach(disc, m, 1, 1))
         whole = linear_weights(body.points[nodes], local.body.points, TIE * body.h)
-        near = local_weights(body, nodes, local, m)
+        near = local_weights(body, nodes, local.body.points, m)
         assert near.shape == whole.shape
         assert abs(near - whole).max() <= 1e-14, m
         assert near.nnz == whole.nnz
@@ -222,6 +222,58 @@ def test_multigrid_on_the_distributed_hierarchy(PETSc):
         assert abs(stats["iterations"] - want_stats["iterations"]) <= 1
         assert stats["relative_residual"] <= 1e-10
         assert np.abs(mine.u - want.u).max() <= 1e-8 * np.abs(want.u).max()
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_smoothed_levels_equal_the_serial_smoothed_levels(PETSc, name):
+    """The smoothed method (coarsening/smoothed.py) across the ranks: P (with its Gershgorin
+    damping reduced over the ranks) and K^m equal the serial ones to 1e-12, each rank holding its
+    own rows."""
+    from peri_cg.coarsening.distributed_hierarchy import DistributedSmoothed, hierarchy_on, level0
+    from peri_cg.coarsening.smoothed import Smoothed
+
+    disc, keep = _setup(name)
+    body = disc.body
+    bonds = pc.cut(body, pc.find_bonds(body, disc.horizon, volume_correction=disc.volume_correction), disc.cracks)
+    K0_serial = pc.stiffness(body, bonds, disc.materials)
+    for sweeps in (0, 2):
+        serial = coarsen(body, K0_serial, disc.dof, 2, keep, Smoothed(sweeps))
+        K0, labels = level0(disc, PETSc.COMM_WORLD)
+        with hierarchy_on(disc, K0, labels, PETSc.COMM_WORLD, 2, keep, DistributedSmoothed(disc, sweeps)) as dist:
+            for m in (1, 2):
+                level = dist[m]
+                assert np.array_equal(level.nodes, serial[m].nodes)
+                assert _relative(petsc.gather_matrix(level.transfer.P), serial[m].transfer.P) <= 1e-12, (sweeps, m)
+                assert _relative(level.K, serial[m].K) <= 1e-12, (sweeps, m)
+                assert np.isclose(level.stats["omega"], serial[m].stats["omega"], rtol=1e-14, atol=0)
+                first, stop = petsc.node_range(body.n_nodes, PETSc.COMM_WORLD)
+                assert level.transfer.P.getOwnershipRange() == (disc.dof * first, disc.dof * stop)
+
+
+
+def test_multigrid_on_the_distributed_smoothed_hierarchy(PETSc):
+    """PCMG on the distributed smoothed levels: the same iterations (to one) and solution as on the
+    serial smoothed hierarchy, two-level [0, 1] and [0, 2]."""
+    from peri_cg.coarsening.distributed_hierarchy import DistributedSmoothed, hierarchy_on, level0
+    from peri_cg.coarsening.smoothed import Smoothed
+    from peri_cg.solvers.multigrid import solve_multigrid, solve_multigrid_distributed
+
+    disc, keep = _setup("plate-bb-crack")
+    body = disc.body
+    right = np.flatnonzero(body.points[:, 0] > body.points[:, 0].max() - body.h)
+    problem = Problem([Displacement("left", keep, [0.0, 0.0]), Displacement("right", right, [1e-3, None])],
+                      body.volumes, disc.dof, body.points)
+    keep_all = np.union1d(keep, right)
+    bonds = pc.cut(body, pc.find_bonds(body, disc.horizon), disc.cracks)
+    serial = coarsen(body, pc.stiffness(body, bonds, disc.materials), disc.dof, 2, keep_all, Smoothed(1))
+    K0, labels = level0(disc, PETSc.COMM_WORLD)
+    with hierarchy_on(disc, K0, labels, PETSc.COMM_WORLD, 2, keep_all, DistributedSmoothed(disc, 1)) as dist:
+        for levels in ([0, 1], [0, 2]):
+            mine, stats = solve_multigrid_distributed(dist, problem, PETSc.COMM_WORLD, levels=levels)
+            want, want_stats = solve_multigrid(serial, problem, PETSc.COMM_SELF, levels=levels)
+            assert abs(stats["iterations"] - want_stats["iterations"]) <= 1, (stats, want_stats)
+            assert stats["relative_residual"] <= 1e-10
+            assert np.abs(mine.u - want.u).max() <= 1e-8 * np.abs(want.u).max()
 
 
 @pytest.mark.parametrize("knobs", [{"radius": 0}, {"radius": 2.5}, {"group": -1}])

@@ -95,8 +95,9 @@ def patch_reach(disc: Discretization, m: int, radius: int, group: int) -> float:
     return to_centre + beyond + disc.stencil()
 
 
-def local_weights(body: Body, nodes: np.ndarray, local: partition.LocalModel, m: int):
-    """The first guess's node weights (interpolation.linear_weights) at the local nodes, from the
+def local_weights(body: Body, nodes: np.ndarray, points: np.ndarray, m: int):
+    """The first guess's node weights (interpolation.linear_weights) at `points` (a rank's local
+    nodes), from the
     level-m nodes near them only: the coarse nodes within a reach of the local nodes, the reach
     doubled until it covers every coarse node the weights looked at (then they are the serial
     ones). Columns: positions in `nodes`. No rank searches the whole level, except in 1D, where a
@@ -105,8 +106,8 @@ def local_weights(body: Body, nodes: np.ndarray, local: partition.LocalModel, m:
     reach = 2.0 ** (m + 1) * body.h * np.sqrt(body.dim)
     while True:
         near = (np.arange(len(nodes)) if body.dim == 1 else
-                partition.nodes_within(body.points[nodes], local.body.points, reach))
-        weights, looked = linear_weights_near(body.points[nodes[near]], local.body.points, TIE * body.h)
+                partition.nodes_within(body.points[nodes], points, reach))
+        weights, looked = linear_weights_near(body.points[nodes[near]], points, TIE * body.h)
         if looked <= reach or len(near) == len(nodes):
             break
         reach *= 2
@@ -157,7 +158,7 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
         kept_nodes = np.flatnonzero(coarse_of[local.nodes] >= 0)
         kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
         kept_columns = (dof * coarse_of[local.nodes[kept_nodes]][:, None] + np.arange(dof)).ravel()
-        P0 = with_identity_rows(local_weights(body, nodes, local, m), kept, kept_columns, dof)
+        P0 = with_identity_rows(local_weights(body, nodes, local.body.points, m), kept, kept_columns, dof)
         builder = Builder(K_local, local.body.points, kept, P0, parts, body.h * 2**m, body.points.min(axis=0), m, dof)
         return P0, builder.correction(radius, group)
 
@@ -187,6 +188,74 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
     if certify:
         stats.update(level_bound(K0, norm_R, K, nodes, dof))
     return P, K, stats
+
+
+def smoothed_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, sweeps: int = 1):
+    """(P^{0<-m}, K^m = P^T K^0 P, stats) of the smoothed method (coarsening/smoothed.py) across
+    the ranks of `comm`: each rank forms P_0's rows at its owned nodes (the coarse nodes near them
+    only, `local_weights`: no local model is needed), and every step P <- P - S P, S = omega
+    D^-1 K^0 on the excluded rows, is one MatMatMult; omega from the Gershgorin bound, reduced
+    across the ranks. The same P and K^m as serially, to round-off."""
+    from mpi4py import MPI
+    from petsc4py import PETSc
+
+    from peri_cg.coarsening.smoothed import DAMPING, Smoothed
+
+    Smoothed(sweeps)  # the same check of the knob: InputError naming the field
+    t0 = time.perf_counter()
+    body, dof = disc.body, disc.dof
+    first, stop = petsc.node_range(body.n_nodes, comm)
+    coarse_of = np.full(body.n_nodes, -1, dtype=np.int64)
+    coarse_of[nodes] = np.arange(len(nodes))
+    kept_nodes = np.flatnonzero(coarse_of[first:stop] >= 0)
+    kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
+    kept_columns = (dof * coarse_of[first + kept_nodes][:, None] + np.arange(dof)).ravel()
+    P0 = petsc.on_every_rank(comm, lambda: with_identity_rows(
+        local_weights(body, nodes, body.points[first:stop], m), kept, kept_columns, dof))
+    P = petsc.matrix_from_triplets(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0),
+                                   (body.n_nodes * dof, len(nodes) * dof), dof, comm, owned=P0)
+    del P0
+    omega = 0.0
+    if sweeps:
+        free = np.ones((stop - first) * dof)
+        free[kept] = 0.0
+        diagonal = K0.getDiagonal()
+        with petsc.destroying(diagonal):
+            d = diagonal.getArray().copy()
+        if comm.tompi4py().allreduce(bool(np.any(d[free > 0] <= 0)), op=MPI.LOR):
+            from peri_cg.errors import SingularBlock
+            raise SingularBlock("K_ff has a zero or negative diagonal entry: an excluded DOF without stiffness (a "
+                                "node without bonds) cannot be interpolated by smoothing; keep it on the level")
+        omega = DAMPING / gershgorin_bound_mat(K0, d, free)
+        S = K0.duplicate(copy=True)
+        with petsc.destroying(S, S.createVecLeft()) as (_, scale):
+            scale.setArray(omega * free / np.where(d > 0, d, 1.0))
+            S.diagonalScale(L=scale)
+            for _ in range(sweeps):
+                with petsc.destroying(S.matMult(P)) as SP:
+                    P.axpy(-1.0, SP, structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
+    with petsc.destroying(K0.matMult(P)) as KP:
+        K = symmetric_copy(P.transposeMatMult(KP))
+    stats = {"sweeps": sweeps, "omega": omega, "error_bound": float("nan"), "patch_seconds": time.perf_counter() - t0,
+             "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
+    return P, K, stats
+
+
+def gershgorin_bound_mat(K0, diagonal: np.ndarray, rows: np.ndarray) -> float:
+    """smoothed.gershgorin_bound of a distributed K^0 (this rank's `diagonal` and `rows` mask of its
+    owned rows): the largest scaled absolute row sum, the maximum reduced across the ranks."""
+    from mpi4py import MPI
+    from petsc4py import PETSc
+
+    indptr, indices, values = K0.getValuesCSR()
+    absolute = PETSc.Mat().createAIJ(size=K0.getSizes(), csr=(indptr, indices, np.abs(values)), comm=K0.getComm())
+    with petsc.destroying(absolute, *absolute.createVecs()) as (_, scale, sums):
+        inverse_root = np.divide(1.0, np.sqrt(np.abs(diagonal)), out=np.zeros_like(diagonal), where=diagonal != 0)
+        scale.setArray(inverse_root)
+        absolute.mult(scale, sums)
+        local = inverse_root * sums.getArray()
+        mine = float(local[rows > 0].max()) if np.any(rows > 0) else 0.0
+    return float(K0.getComm().tompi4py().allreduce(mine, op=MPI.MAX))
 
 
 def symmetric_copy(K):

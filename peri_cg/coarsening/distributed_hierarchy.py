@@ -5,6 +5,8 @@ The methods, as Coarseners of `DistributedHierarchy`:
 
 * `DistributedLocalized`: the localized level of coarsening/distributed.py, per level, at a fixed
   radius or at the radius the serial search chooses for a tolerance;
+* `DistributedSmoothed`: the smoothed level (coarsening/smoothed.py: PCMG's hierarchy from a
+  few sparse products, no patch solves);
 * `DistributedImplicit`: the exact Schur complement, matrix-free (linalg/implicit.py
   ImplicitSchur of the distributed K^0: its blocks as distributed sub-matrices, the inner CG on
   K_ff across the ranks), preconditioned by the distributed localized level: the exact route at
@@ -22,12 +24,13 @@ import numpy as np
 
 from peri_cg.coarsening.base import LevelBuild
 from peri_cg.coarsening.distributed import (Discretization, symmetric_copy, localized_level,
-                                            release_freed_memory)
+                                            release_freed_memory, smoothed_level)
 from peri_cg.coarsening.distributed_selection import DistributedSelection
 from peri_cg.coarsening.hierarchy import Hierarchy, Level, check_levels
 from peri_cg.coarsening.implicit import Implicit
 from peri_cg.coarsening.localized import DEFAULT_RADIUS, Localized, search_radius
 from peri_cg.coarsening.selection import level_nodes
+from peri_cg.coarsening.smoothed import Smoothed
 from peri_cg.errors import InputError
 from peri_cg.linalg import petsc
 from peri_cg.linalg.bounds import certified_lambda_min_mat
@@ -123,6 +126,29 @@ class DistributedLocalized(Localized):
         for mat in self._built:
             mat.destroy()
         self._built = []
+
+
+class DistributedSmoothed(DistributedLocalized):
+    """The smoothed method (coarsening/smoothed.py, PCMG's cheap hierarchy) on a distributed K^0:
+    each level is `smoothed_level` across the hierarchy's communicator; transfers and release as
+    the distributed localized method's."""
+
+    name = "smoothed"
+    SCHEMA = Smoothed.SCHEMA
+
+    def __init__(self, disc: Discretization, sweeps: int = 1):
+        Smoothed(sweeps)  # InputError naming the field
+        super().__init__(disc, certify=False)
+        self.options = {"sweeps": int(sweeps)}
+        self.sweeps = int(sweeps)
+
+    def build(self, hierarchy, m: int) -> LevelBuild:
+        from peri_cg.linalg.operator import PetscOperator
+
+        P, K, stats = smoothed_level(self.disc, hierarchy.levels[0].operator.mat, hierarchy.levels[m].nodes, m,
+                                     hierarchy.comm, self.sweeps)
+        self._built += [P, K]
+        return LevelBuild(PetscOperator(K), DistributedTransfer(P, 0, m), stats)
 
 
 class DistributedImplicit(Implicit):

@@ -34,7 +34,12 @@ whose columns that of the coarser (petsc.node_range), block size = DOFs per node
 Options, all under the prefix (default "mg_"); defaults are set in code, the command line wins:
 -mg_ksp_type cg, -mg_ksp_norm_type unpreconditioned (iterations count the true residual: the same
 stopping test for every preconditioner), -mg_pc_mg_galerkin both, smoothers -mg_mg_levels_ksp_type
-chebyshev -mg_mg_levels_pc_type jacobi (2 steps), coarse -mg_mg_coarse_pc_type cholesky with MUMPS.
+richardson -mg_mg_levels_pc_type sor (one symmetric SOR sweep, each rank's rows: symmetric, so the
+V-cycle is; no eigenvalue estimate), coarse -mg_mg_coarse_pc_type cholesky with MUMPS. SOR's sweep
+is local to each rank, so the iterations may change with the rank count; Chebyshev/Jacobi
+(-mg_mg_levels_ksp_type chebyshev -mg_mg_levels_pc_type jacobi -mg_mg_levels_ksp_max_it 2, the
+default before) is the same operator on any rank count, and was slower on every case of
+docs/multigrid.md.
 Every PETSc object is destroyed before return (petsc.destroying).
 """
 from __future__ import annotations
@@ -55,8 +60,8 @@ from peri_cg.solvers.problem import Displacement, Problem, Solution, petsc_failu
 from peri_cg.solvers.systems import in_place_system
 
 KRYLOV_DEFAULTS = {"ksp_type": "cg", "ksp_norm_type": "unpreconditioned", "ksp_max_it": "1000"}
-MG_DEFAULTS = {"pc_mg_galerkin": "both", "mg_levels_ksp_type": "chebyshev", "mg_levels_pc_type": "jacobi",
-               "mg_levels_ksp_max_it": "2", "mg_coarse_ksp_type": "preonly", "mg_coarse_pc_type": "cholesky",
+MG_DEFAULTS = {"pc_mg_galerkin": "both", "mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
+               "mg_levels_ksp_max_it": "1", "mg_coarse_ksp_type": "preonly", "mg_coarse_pc_type": "cholesky",
                "mg_coarse_pc_factor_mat_solver_type": "mumps"}
 
 
