@@ -50,6 +50,16 @@ def _serial(disc, keep, levels, radius, group):
     return coarsen(body, K0, disc.dof, levels, keep, method="localized", radius=radius, group=group, parts=parts)
 
 
+def _pulled_plate():
+    """(disc, problem, kept nodes) of the cracked plate clamped at the left and pulled at the right."""
+    disc, keep = _setup("plate-bb-crack")
+    body = disc.body
+    right = np.flatnonzero(body.points[:, 0] > body.points[:, 0].max() - body.h)
+    problem = Problem([Displacement("left", keep, [0.0, 0.0]), Displacement("right", right, [1e-3, None])],
+                      body.volumes, disc.dof, body.points)
+    return disc, problem, np.union1d(keep, right)
+
+
 def _relative(A, B) -> float:
     return float(abs(A - B).max() / abs(B).max())
 
@@ -200,12 +210,8 @@ def test_multigrid_on_the_distributed_hierarchy(PETSc):
     from peri_cg.solvers.multigrid import (constrained_interpolation, distributed_constrained_interpolation,
                                            solve_multigrid, solve_multigrid_distributed)
 
-    disc, keep = _setup("plate-bb-crack")
+    disc, problem, keep_all = _pulled_plate()
     body = disc.body
-    right = np.flatnonzero(body.points[:, 0] > body.points[:, 0].max() - body.h)
-    problem = Problem([Displacement("left", keep, [0.0, 0.0]), Displacement("right", right, [1e-3, None])],
-                      body.volumes, disc.dof, body.points)
-    keep_all = np.union1d(keep, right)
     serial = _serial(disc, keep_all, 2, 2, 1)
     with coarsen_distributed(disc, PETSc.COMM_WORLD, 2, keep_all, radius=2, group=1, certify=False) as dist:
         for fine, coarse in ((0, 1), (1, 2), (0, 2)):
@@ -258,12 +264,8 @@ def test_multigrid_on_the_distributed_smoothed_hierarchy(PETSc):
     from peri_cg.coarsening.smoothed import Smoothed
     from peri_cg.solvers.multigrid import solve_multigrid, solve_multigrid_distributed
 
-    disc, keep = _setup("plate-bb-crack")
+    disc, problem, keep_all = _pulled_plate()
     body = disc.body
-    right = np.flatnonzero(body.points[:, 0] > body.points[:, 0].max() - body.h)
-    problem = Problem([Displacement("left", keep, [0.0, 0.0]), Displacement("right", right, [1e-3, None])],
-                      body.volumes, disc.dof, body.points)
-    keep_all = np.union1d(keep, right)
     bonds = pc.cut(body, pc.find_bonds(body, disc.horizon), disc.cracks)
     serial = coarsen(body, pc.stiffness(body, bonds, disc.materials), disc.dof, 2, keep_all, Smoothed(1))
     K0, labels = level0(disc, PETSc.COMM_WORLD)
