@@ -1,6 +1,7 @@
 """Preconditioners of CG for level-0 solves, side by side in one run (ratios, on a shared machine).
 
     .venv/bin/python scripts/bench_multigrid.py [--quick] [--write docs/multigrid.md]
+    .venv/bin/python scripts/bench_multigrid.py --paired 7 [--write docs/multigrid.md]
 
 (a) peri_cg's hierarchy as PCMG (solvers/multigrid.py): localized levels at radius 1 and 2, without
     the error certificate, and smoothed levels (coarsening/smoothed.py, 0 or 1 Jacobi step), with
@@ -223,6 +224,48 @@ def table(info, rows) -> str:
     return "\n".join(lines)
 
 
+# The total-time target at the largest sizes, where one run's margin is within the machine's noise:
+# the fastest smoothed variant of each case and GAMG in turn (A B A B ...), one pair of warm-up.
+PAIRED = [(bar, 0.0125, [0, 2]), (plate, 128, [0, 2]), (plate, 128, [0, 1]), (block3d, 12, [0, 1]),
+          (block3d, 16, [0, 1])]
+PAIRED_BEGIN, PAIRED_END = "<!-- bench_multigrid_paired:begin -->", "<!-- bench_multigrid_paired:end -->"
+
+
+def paired(fn, size, levels, repeats: int) -> str:
+    """One table row: PCMG smoothed s=0 (build + setup + solve) against GAMG (setup + solve),
+    `repeats` pairs in turn; medians, and the median and range of the ratios pair by pair."""
+    name, body, bonds, laws, problem = fn(size)
+    K0 = pc.stiffness(body, bonds, laws)
+    level0 = coarsen(body, K0, problem.dof, 0)[0]
+    ours, theirs = [], []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        h = coarsen(body, K0, problem.dof, levels[-1], problem.nodes_to_keep(), Smoothed(0), build=levels[1:])
+        build = time.perf_counter() - t0
+        _, mine = solve_multigrid(h, problem, COMM, prefix="mg_", levels=levels)
+        _, other = krylov_solve(level0, problem, COMM, "gamg_", gamg)
+        ours.append(build + mine["setup_seconds"] + mine["solve_seconds"])
+        theirs.append(other["setup_seconds"] + other["solve_seconds"])
+    ours, theirs = np.array(ours[1:]), np.array(theirs[1:])
+    ratio = ours / theirs
+    fewer = mine["iterations"] < other["iterations"]
+    faster = np.median(ratio) < 1.0
+    print(f"  {name} {levels}: {np.median(ours):.2f} s against {np.median(theirs):.2f} s, ratio {np.median(ratio):.2f} "
+          f"({ratio.min():.2f}-{ratio.max():.2f})", flush=True)
+    return (f"| {name} | {levels} | {mine['iterations']} ({other['iterations']}) | {np.median(ours):.2f} | "
+            f"{np.median(theirs):.2f} | {np.median(ratio):.2f} ({ratio.min():.2f}-{ratio.max():.2f}) | "
+            f"{'met' if fewer and faster else 'missed'} |")
+
+
+def paired_tables(repeats: int) -> str:
+    lines = [f"Command: `.venv/bin/python scripts/bench_multigrid.py --paired {repeats}`; BLAS (1 thread): "
+             f"{blas_kernel()}; {time.strftime('%Y-%m-%d')}. PCMG smoothed s=0 against GAMG (rigid nns), "
+             f"{repeats} pairs in turn after one.", "",
+             "| case | PCMG levels | iterations (GAMG) | PCMG total s, median | GAMG total s, median | "
+             "ratio, median (range) | fewer iterations and faster |", "|---|---|---:|---:|---:|---:|---|"]
+    return "\n".join(lines + [paired(fn, size, levels, repeats) for fn, size, levels in PAIRED]) + "\n"
+
+
 def main():
     # One BLAS thread: on 2 cores shared with other jobs, 2 OpenBLAS threads per process spin against
     # each other, and the same patch solves took 0.9, 11 and 35 s in three repeats (0.25 s each at 1).
@@ -230,7 +273,14 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="the smallest size of each case only")
     parser.add_argument("--write", help="put the tables into this markdown file between the markers")
+    parser.add_argument("--paired", type=int, metavar="N", help="only the paired repeats of the total-time target")
     args = parser.parse_args()
+    if args.paired:
+        text = paired_tables(args.paired)
+        print(text)
+        if args.write:
+            write_between(args.write, PAIRED_BEGIN, PAIRED_END, text)
+        return
     cases = [(bar, [0.05, 0.025, 0.0125]), (plate, [32, 64, 128]), (block3d, [8, 12, 16])]
     cases = [(fn, sizes[:1]) if args.quick else (fn, sizes) for fn, sizes in cases]
     header = [f"Command: `.venv/bin/python scripts/bench_multigrid.py{' --quick' if args.quick else ''}`; "

@@ -18,6 +18,10 @@ and metered per rank (peri_cg/studies/footprint.py):
     factor L0     MUMPS LDL^T of the constrained K^0 (distributed)
     solve MG      CG + PCMG over levels 0, 2 with the distributed P (set-up included)
     solve GAMG    CG + GAMG with the rigid near-nullspace (set-up included), for comparison
+    smoothed level  the node sets again and the smoothed level (coarsening/smoothed.py, sweeps 0:
+                  P_0 and P^T K^0 P, no patch solves) at level SMOOTHED[dim], once the localized
+                  levels are freed
+    solve MG smoothed  CG + PCMG over levels 0 and that level
 
 Each (n, ranks) runs in a fresh worker process (one BLAS thread per process, as scripts/scaling.py).
 Between stages the worker gives freed heap memory back to the system (`release_freed_memory`,
@@ -43,10 +47,14 @@ BEGIN, END = "<!-- distributed:begin -->", "<!-- distributed:end -->"
 # The coarse levels of each dimension (2D: levels 1-2, radius 1, group 1; 3D: level 1, radius 1,
 # group 2, as scripts/scaling.py), and the stages each worker meters.
 LEVELS = {2: ([1, 2], 1, 1), 3: ([1], 1, 2)}
+# The coarse level of the smoothed PCMG (coarsening/smoothed.py, no smoothing step): the two-level
+# cycle of docs/multigrid.md that was fastest in each dimension.
+SMOOTHED = {2: 2, 3: 1}
 
 
 def stages_of(dim: int) -> list[str]:
-    return ["K0", "pieces", "selection"] + [f"level {m}" for m in LEVELS[dim][0]] + ["factor L0", "solve MG", "solve GAMG"]
+    return (["K0", "pieces", "selection"] + [f"level {m}" for m in LEVELS[dim][0]]
+            + ["factor L0", "solve MG", "solve GAMG", "smoothed level", "solve MG smoothed"])
 
 
 def worker(dim: int, n: int, out: str):
@@ -60,7 +68,7 @@ def worker(dim: int, n: int, out: str):
 
     import peri_cg as pc
     from peri_cg.coarsening.distributed import Discretization, release_freed_memory
-    from peri_cg.coarsening.distributed_hierarchy import DistributedLocalized, hierarchy_on
+    from peri_cg.coarsening.distributed_hierarchy import DistributedLocalized, DistributedSmoothed, hierarchy_on
     from peri_cg.linalg import petsc as pp
     from peri_cg.model import partition
     from peri_cg.solvers.multigrid import krylov_solve, solve_multigrid_distributed
@@ -113,6 +121,15 @@ def worker(dim: int, n: int, out: str):
             gamg_solution, gamg = krylov_solve(finest, problem, comm, "gamg_", lambda ksp, A, owned: ksp.getPC().setType("gamg"))
         agree = float(np.abs(mg_solution.u - gamg_solution.u).max() / np.abs(gamg_solution.u).max())
         nnz = [int(hierarchy[m].operator.mat.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"]) for m in [0] + levels]
+        hierarchy.method.release()  # the localized levels' Mats, before the smoothed level is built
+        K0 = K0.duplicate(copy=True)  # the smoothed hierarchy's own (closing this one destroys K^0)
+    coarse = SMOOTHED[dim]
+    with stage("smoothed level"):
+        smoothed = hierarchy_on(disc, K0, labels, comm, coarse, problem.nodes_to_keep(), DistributedSmoothed(disc, 0),
+                                build=[coarse])
+    with smoothed, stage("solve MG smoothed"):
+        smoothed_solution, mg_smoothed = solve_multigrid_distributed(smoothed, problem, comm, levels=[0, coarse])
+    agree = max(agree, float(np.abs(smoothed_solution.u - gamg_solution.u).max() / np.abs(gamg_solution.u).max()))
     if comm.getRank() == 0:
         from peri_cg.app.environment import blas_kernel
 
@@ -121,6 +138,8 @@ def worker(dim: int, n: int, out: str):
                   "ghost_nodes": ghosts, "mg": {k: mg[k] for k in ("iterations", "setup_seconds", "solve_seconds",
                                                                    "operator_complexity")},
                   "gamg": {k: gamg[k] for k in ("iterations", "setup_seconds", "solve_seconds", "operator_complexity")},
+                  "mg_smoothed": {k: mg_smoothed[k] for k in ("iterations", "setup_seconds", "solve_seconds",
+                                                              "operator_complexity")},
                   "mg_vs_gamg_solution": agree, "base_mb": base, "stages": stage.rows}
         with open(out, "w") as f:
             json.dump(record, f)
@@ -129,6 +148,10 @@ def worker(dim: int, n: int, out: str):
 def run(dim: int, n: int, ranks: int, folder: str, trim: bool = True) -> dict:
     out = os.path.join(folder, f"distributed_{dim}d_{n}_{ranks}.json")
     return run_worker(__file__, [str(dim), str(n), out] + ([] if trim else ["--no-trim"]), out, ranks)
+
+
+def smoothed_iterations(record: dict) -> str:
+    return str(record["mg_smoothed"]["iterations"]) if "mg_smoothed" in record else "-"
 
 
 def peak(record: dict) -> float:
@@ -149,23 +172,26 @@ def dimension_tables(results: list[dict], dim: int) -> list[str]:
     levels = LEVELS[dim][0]
     body = ("a bond-based plate of 2n x n nodes, levels 1-2 at radius 1, group 1" if dim == 2 else
             "an LPS block of 2n x n x n nodes, level 1 at radius 1, group 2")
-    head = "| DOFs | ranks | ghosts per rank | " + " | ".join(stages) + " | peak MB per rank | MG its (GAMG) |"
+    head = ("| DOFs | ranks | ghosts per rank | " + " | ".join(stages)
+            + " | peak MB per rank | MG its, smoothed (GAMG) |")
     lines = [f"**{dim}D** ({body}). Seconds / own MB of each stage (largest over the ranks), and the largest peak "
              "of any rank.", "", head, "|" + "---:|" * (len(stages) + 5)]
     for r in results:
         cells = [f"{r['stages'][s]['seconds']:.2f} / {max(r['stages'][s]['own_mb']):.0f}" for s in stages]
         lines.append(f"| {r['dofs']} | {r['ranks']} | {max(r['ghost_nodes'])} | " + " | ".join(cells)
-                     + f" | {peak(r):.0f} | {r['mg']['iterations']} ({r['gamg']['iterations']}) |")
+                     + f" | {peak(r):.0f} | {r['mg']['iterations']}, {smoothed_iterations(r)} ({r['gamg']['iterations']}) |")
     lines += ["", f"{dim}D: the peak of each stage (MB, the largest rank): what is live during it, the stage's own work "
               "included.", "", "| DOFs | ranks | " + " | ".join(stages) + " |", "|" + "---:|" * (len(stages) + 2)]
     for r in results:
         lines.append(f"| {r['dofs']} | {r['ranks']} | " + " | ".join(f"{max(r['stages'][s]['peak_mb']):.0f}" for s in stages)
                      + " |")
     lines += ["", f"{dim}D: peak memory per rank, 2 ranks against 1 (target <= 0.6), and the total set-up + solve time "
-              f"of PCMG (hierarchy build included: level{'s' if len(levels) > 1 else ''} "
-              f"{'-'.join(map(str, levels))} + solve MG) against GAMG's:", "",
-              "| DOFs | peak 1 rank MB | peak 2 ranks MB | ratio | target | PCMG total s (1 / 2 ranks) | GAMG s (1 / 2) |",
-              "|---:|---:|---:|---:|---|---:|---:|"]
+              f"of PCMG, the hierarchy's build included (localized: selection + level{'s' if len(levels) > 1 else ''} "
+              f"{'-'.join(map(str, levels))} + solve MG; smoothed: smoothed level, its selection included, + solve MG "
+              f"smoothed), against GAMG's:", "",
+              "| DOFs | peak 1 rank MB | peak 2 ranks MB | ratio | target | PCMG localized s (1 / 2 ranks) "
+              "| PCMG smoothed s (1 / 2) | GAMG s (1 / 2) |",
+              "|---:|---:|---:|---:|---|---:|---:|---:|"]
     by = {(r["dofs"], r["ranks"]): r for r in results}
     for dofs in sorted({r["dofs"] for r in results}):
         one, two = by.get((dofs, 1)), by.get((dofs, 2))
@@ -173,12 +199,15 @@ def dimension_tables(results: list[dict], dim: int) -> list[str]:
             continue
         ratio = peak(two) / peak(one)
 
-        def mg_total(r):
-            return sum(r["stages"][s]["seconds"] for s in [f"level {m}" for m in levels] + ["solve MG"])
+        def seconds(r, names):
+            return sum(r["stages"][s]["seconds"] for s in names if s in r["stages"])
 
+        localized = ["selection"] + [f"level {m}" for m in levels] + ["solve MG"]
+        smoothed = ["smoothed level", "solve MG smoothed"]
         lines.append(f"| {dofs} | {peak(one):.0f} | {peak(two):.0f} | {ratio:.2f} | {'met' if ratio <= 0.6 else 'missed'} "
-                     f"| {mg_total(one):.2f} / {mg_total(two):.2f} | {one['stages']['solve GAMG']['seconds']:.2f} / "
-                     f"{two['stages']['solve GAMG']['seconds']:.2f} |")
+                     f"| {seconds(one, localized):.2f} / {seconds(two, localized):.2f} "
+                     f"| {seconds(one, smoothed):.2f} / {seconds(two, smoothed):.2f} "
+                     f"| {seconds(one, ['solve GAMG']):.2f} / {seconds(two, ['solve GAMG']):.2f} |")
     return lines + [""]
 
 
@@ -186,7 +215,7 @@ def dimension_tables(results: list[dict], dim: int) -> list[str]:
 # local work over owned + halo nodes, a global MUMPS factorization, O(N) on every rank, or
 # "mixed": a replicated part and a local one, told apart by the 1- and 2-rank runs of the largest size.
 KINDS = {"K0": "local", "pieces": "mixed", "selection": "mixed", "factor L0": "factorization", "solve MG": "local",
-         "solve GAMG": "local"}
+         "solve GAMG": "local", "smoothed level": "mixed", "solve MG smoothed": "local"}
 
 
 def model_tables(results: list[dict], dim: int) -> list[str]:
