@@ -103,7 +103,9 @@ def local_weights(body: Body, nodes: np.ndarray, points: np.ndarray, m: int):
     ones). Columns: positions in `nodes`. No rank searches the whole level, except in 1D, where a
     node between two coarse nodes far apart would be extrapolated from one side: there the whole
     level is used (a bar's coarse nodes are few)."""
-    reach = 2.0 ** (m + 1) * body.h * np.sqrt(body.dim)
+    # 4 coarse cells' diagonals: the weights looked 3-5.5 cells away on plates and blocks with kept
+    # boundary nodes (measured), so the first try usually suffices; each doubling recomputes them all.
+    reach = 2.0 ** (m + 2) * body.h * np.sqrt(body.dim)
     while True:
         near = (np.arange(len(nodes)) if body.dim == 1 else
                 partition.nodes_within(body.points[nodes], points, reach))
@@ -195,7 +197,7 @@ def smoothed_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, sw
     the ranks of `comm`: each rank forms P_0's rows at its owned nodes (the coarse nodes near them
     only, `local_weights`: no local model is needed), and every step P <- P - S P, S = omega
     D^-1 K^0 on the excluded rows, is one MatMatMult; omega from the Gershgorin bound, reduced
-    across the ranks. The same P and K^m as serially, to round-off."""
+    across the ranks; K^m by MatPtAP. The same P and K^m as serially, to round-off."""
     from mpi4py import MPI
     from petsc4py import PETSc
 
@@ -234,8 +236,9 @@ def smoothed_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, sw
             for _ in range(sweeps):
                 with petsc.destroying(S.matMult(P)) as SP:
                     P.axpy(-1.0, SP, structure=PETSc.Mat.Structure.DIFFERENT_NONZERO_PATTERN)
-    with petsc.destroying(K0.matMult(P)) as KP:
-        K = symmetric_copy(P.transposeMatMult(KP))
+    # MatPtAP here (no certificate needs K^0 P): 1.56 / 1.14 s on 1 / 2 ranks against 1.85 / 1.81 s
+    # for MatMatMult + MatTransposeMatMult on a 410k-DOF plate, and less memory on 2 ranks (measured).
+    K = symmetric_copy(K0.ptap(P))
     stats = {"sweeps": sweeps, "omega": omega, "error_bound": float("nan"), "patch_seconds": time.perf_counter() - t0,
              "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
     return P, K, stats
