@@ -107,3 +107,9 @@ def test_an_excluded_dof_without_stiffness_is_refused():
     K = sp.csr_matrix(sp.diags([2.0, 0.0, 2.0, 2.0]))
     with pytest.raises(SingularBlock, match="without stiffness"):
         smoothed_prolongation(K, sp.csr_matrix(np.ones((4, 1))), np.array([0]), 1)
+
+
+def test_a_level_that_retains_every_dof_is_left_as_the_identity():
+    K = sp.csr_matrix(sp.diags([2.0, 3.0, 4.0]) - 0.5 * sp.eye(3, k=1) - 0.5 * sp.eye(3, k=-1))
+    P, omega = smoothed_prolongation(K, sp.identity(3, format="csr"), np.arange(3), 2)
+    assert omega == 0.0 and (abs(P - sp.identity(3)) > 0).nnz == 0

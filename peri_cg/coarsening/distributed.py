@@ -97,10 +97,9 @@ def patch_reach(disc: Discretization, m: int, radius: int, group: int) -> float:
 
 def local_weights(body: Body, nodes: np.ndarray, points: np.ndarray, m: int):
     """The first guess's node weights (interpolation.linear_weights) at `points` (a rank's local
-    nodes), from the
-    level-m nodes near them only: the coarse nodes within a reach of the local nodes, the reach
-    doubled until it covers every coarse node the weights looked at (then they are the serial
-    ones). Columns: positions in `nodes`. No rank searches the whole level, except in 1D, where a
+    nodes), from the level-m nodes near them only: the coarse nodes within a reach of the local
+    nodes, the reach doubled until it covers every coarse node the weights looked at (then they are
+    the serial ones). Columns: positions in `nodes`. No rank searches the whole level, except in 1D, where a
     node between two coarse nodes far apart would be extrapolated from one side: there the whole
     level is used (a bar's coarse nodes are few)."""
     # 4 coarse cells' diagonals: the weights looked 3-5.5 cells away on plates and blocks with kept
@@ -155,11 +154,7 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
         parts = stiffness_parts(local.body, local.bonds, disc.materials, disc.mixing)
         mine = owned_terms(parts, local, body, body.h * 2**m, group, comm)
         parts = StiffnessParts(parts.H[mine], parts.s[mine], parts.centres[mine])
-        coarse_of = np.full(body.n_nodes, -1, dtype=np.int64)
-        coarse_of[nodes] = np.arange(len(nodes))
-        kept_nodes = np.flatnonzero(coarse_of[local.nodes] >= 0)
-        kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
-        kept_columns = (dof * coarse_of[local.nodes[kept_nodes]][:, None] + np.arange(dof)).ravel()
+        kept, kept_columns = retained_rows(nodes, local.nodes, body.n_nodes, dof)
         P0 = with_identity_rows(local_weights(body, nodes, local.body.points, m), kept, kept_columns, dof)
         builder = Builder(K_local, local.body.points, kept, P0, parts, body.h * 2**m, body.points.min(axis=0), m, dof)
         return P0, builder.correction(radius, group)
@@ -192,6 +187,16 @@ def localized_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, r
     return P, K, stats
 
 
+def retained_rows(nodes: np.ndarray, rows: np.ndarray, n_nodes: int, dof: int) -> tuple[np.ndarray, np.ndarray]:
+    """(positions in `rows`' DOFs, columns of level m) of the retained DOFs among the nodes `rows`
+    (global indices), for `with_identity_rows`; `nodes`: level m's nodes."""
+    coarse_of = np.full(n_nodes, -1, dtype=np.int64)
+    coarse_of[nodes] = np.arange(len(nodes))
+    kept_nodes = np.flatnonzero(coarse_of[rows] >= 0)
+    kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
+    return kept, (dof * coarse_of[rows[kept_nodes]][:, None] + np.arange(dof)).ravel()
+
+
 def smoothed_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, sweeps: int = 1):
     """(P^{0<-m}, K^m = P^T K^0 P, stats) of the smoothed method (coarsening/smoothed.py) across
     the ranks of `comm`: each rank forms P_0's rows at its owned nodes (the coarse nodes near them
@@ -201,17 +206,13 @@ def smoothed_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, sw
     from mpi4py import MPI
     from petsc4py import PETSc
 
-    from peri_cg.coarsening.smoothed import DAMPING, Smoothed
+    from peri_cg.coarsening.smoothed import DAMPING, Smoothed, without_stiffness
 
     Smoothed(sweeps)  # the same check of the knob: InputError naming the field
     t0 = time.perf_counter()
     body, dof = disc.body, disc.dof
     first, stop = petsc.node_range(body.n_nodes, comm)
-    coarse_of = np.full(body.n_nodes, -1, dtype=np.int64)
-    coarse_of[nodes] = np.arange(len(nodes))
-    kept_nodes = np.flatnonzero(coarse_of[first:stop] >= 0)
-    kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
-    kept_columns = (dof * coarse_of[first + kept_nodes][:, None] + np.arange(dof)).ravel()
+    kept, kept_columns = retained_rows(nodes, np.arange(first, stop), body.n_nodes, dof)
     P0 = petsc.on_every_rank(comm, lambda: with_identity_rows(
         local_weights(body, nodes, body.points[first:stop], m), kept, kept_columns, dof))
     P = petsc.matrix_from_triplets(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0),
@@ -225,10 +226,9 @@ def smoothed_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, sw
         with petsc.destroying(diagonal):
             d = diagonal.getArray().copy()
         if comm.tompi4py().allreduce(bool(np.any(d[free > 0] <= 0)), op=MPI.LOR):
-            from peri_cg.errors import SingularBlock
-            raise SingularBlock("K_ff has a zero or negative diagonal entry: an excluded DOF without stiffness (a "
-                                "node without bonds) cannot be interpolated by smoothing; keep it on the level")
-        omega = DAMPING / gershgorin_bound_mat(K0, d, free)
+            raise without_stiffness()
+        bound = gershgorin_bound_mat(K0, d, free)
+        omega = DAMPING / bound if bound > 0 else 0.0  # 0: every DOF retained, nothing to smooth
         S = K0.duplicate(copy=True)
         with petsc.destroying(S, S.createVecLeft()) as (_, scale):
             scale.setArray(omega * free / np.where(d > 0, d, 1.0))
@@ -239,7 +239,7 @@ def smoothed_level(disc: Discretization, K0, nodes: np.ndarray, m: int, comm, sw
     # MatPtAP here (no certificate needs K^0 P): 1.56 / 1.14 s on 1 / 2 ranks against 1.85 / 1.81 s
     # for MatMatMult + MatTransposeMatMult on a 410k-DOF plate, and less memory on 2 ranks (measured).
     K = symmetric_copy(K0.ptap(P))
-    stats = {"sweeps": sweeps, "omega": omega, "error_bound": float("nan"), "patch_seconds": time.perf_counter() - t0,
+    stats = {"sweeps": sweeps, "omega": omega, "error_bound": float("nan"), "seconds": time.perf_counter() - t0,
              "nonzeros_P": int(P.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])}
     return P, K, stats
 

@@ -165,6 +165,16 @@ class Localized(Coarsener):
         return LocalizedTransfer(P[level0.dofs(lf.nodes)], fine, coarse)
 
 
+def serial_first_guess(hierarchy, m: int) -> tuple[sp.csr_matrix, np.ndarray, sp.csr_matrix]:
+    """(K^0 in scipy, the retained DOFs of level m, P_0) of a replicated hierarchy: what the serial
+    localized and smoothed methods start from."""
+    level0, coarse = hierarchy.levels[0], hierarchy.levels[m]
+    body = hierarchy.body
+    kept = level0.dofs(coarse.nodes)
+    P0 = first_guess(body.points[coarse.nodes], body.points, kept, np.arange(len(kept)), level0.dof, TIE * body.h)
+    return sp.csr_matrix(level0.operator.array), kept, P0
+
+
 class Builder:
     """The pieces of one level's prolongation: interpolation, cell groups, patches and solves.
 
@@ -197,12 +207,9 @@ class Builder:
     @classmethod
     def for_level(cls, hierarchy, m: int) -> "Builder":
         """The serial route: the replicated level 0 of `hierarchy` and all its terms."""
-        level0, coarse = hierarchy.levels[0], hierarchy.levels[m]
-        body = hierarchy.body
-        kept = level0.dofs(coarse.nodes)
-        P0 = first_guess(body.points[coarse.nodes], body.points, kept, np.arange(len(kept)), level0.dof, TIE * body.h)
-        return cls(sp.csr_matrix(level0.operator.array), body.points, kept, P0, hierarchy.parts,
-                   body.h * 2**m, body.points.min(axis=0), m, level0.dof)
+        body, dof = hierarchy.body, hierarchy.levels[0].dof
+        K, kept, P0 = serial_first_guess(hierarchy, m)
+        return cls(K, body.points, kept, P0, hierarchy.parts, body.h * 2**m, body.points.min(axis=0), m, dof)
 
     def prolongation(self, radius: int, group: int | None = None) -> sp.csr_matrix:
         """P = P_0 + sum_G Q_G with patches of `radius` level-m cells around each group G."""

@@ -31,8 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from peri_cg.coarsening.base import LevelBuild
-from peri_cg.coarsening.interpolation import TIE, first_guess
-from peri_cg.coarsening.localized import Localized, LocalizedTransfer
+from peri_cg.coarsening.localized import Localized, LocalizedTransfer, serial_first_guess
 from peri_cg.errors import InputError, SingularBlock
 from peri_cg.linalg.operator import SparseOperator
 
@@ -56,11 +55,7 @@ class Smoothed(Localized):
         self.sweeps = int(sweeps)
 
     def build(self, hierarchy, m: int) -> LevelBuild:
-        level0, coarse = hierarchy.levels[0], hierarchy.levels[m]
-        body = hierarchy.body
-        kept = level0.dofs(coarse.nodes)
-        P0 = first_guess(body.points[coarse.nodes], body.points, kept, np.arange(len(kept)), level0.dof, TIE * body.h)
-        K = sp.csr_matrix(level0.operator.array)
+        K, kept, P0 = serial_first_guess(hierarchy, m)
         P, omega = smoothed_prolongation(K, P0, kept, self.sweeps)
         KP = sp.csr_matrix(K @ P)
         Km = sp.csr_matrix(P.T @ KP)
@@ -82,9 +77,9 @@ def smoothed_prolongation(K: sp.csr_matrix, P0: sp.csr_matrix, kept: np.ndarray,
     free[kept] = 0.0
     diagonal = K.diagonal()
     if np.any(diagonal[free > 0] <= 0):
-        raise SingularBlock("K_ff has a zero or negative diagonal entry: an excluded DOF without stiffness (a node "
-                            "without bonds) cannot be interpolated by smoothing; keep it on the level "
-                            "(coarsen(keep=...)) or remove it from the body")
+        raise without_stiffness()
+    if not free.any():  # every DOF retained: P_0 is the identity, nothing to smooth
+        sweeps = 0
     if omega is None and sweeps:
         omega = DAMPING / gershgorin_bound(K, free)
     P = sp.csr_matrix(P0)
@@ -93,6 +88,13 @@ def smoothed_prolongation(K: sp.csr_matrix, P0: sp.csr_matrix, kept: np.ndarray,
         for _ in range(sweeps):
             P = sp.csr_matrix(P - S @ P)
     return P, float(omega or 0.0)
+
+
+def without_stiffness() -> SingularBlock:
+    """The refusal of an excluded DOF whose diagonal is not positive (both routes raise it)."""
+    return SingularBlock("K_ff has a zero or negative diagonal entry: an excluded DOF without stiffness (a node "
+                         "without bonds) cannot be interpolated by smoothing; keep it on the level "
+                         "(coarsen(keep=...)) or remove it from the body")
 
 
 def gershgorin_bound(K: sp.csr_matrix, rows: np.ndarray) -> float:
