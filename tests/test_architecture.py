@@ -20,7 +20,7 @@ ALLOWED = {
     "solvers": BELOW_SOLVERS,
     "files": BELOW_SOLVERS,
     "dynamics": BELOW_SOLVERS | {"solvers"},
-    "examples": BELOW_SOLVERS | {"solvers"},
+    "examples": BELOW_SOLVERS | {"solvers", "dynamics"},
     "studies": BELOW_SOLVERS | {"solvers", "examples"},
     "app": BELOW_SOLVERS | {"solvers", "examples", "studies", "dynamics", "files"},
     "main": {"app"},

@@ -8,8 +8,8 @@ from peri_cg.dynamics import approximations as ap
 from peri_cg.dynamics import integrators as it
 from peri_cg.dynamics import kernels as kr
 from peri_cg.dynamics import loads as ld
-from peri_cg.dynamics.cases import scalar_lattice
 from peri_cg.dynamics.study import trajectory_error
+from peri_cg.examples import scalar_lattice
 
 pytestmark = pytest.mark.petsc
 LONG = 100_000

@@ -1,7 +1,6 @@
 """Study code: error measurements across levels, reused by the scripts and by future studies.
 
 invariance  solve on every level and compare with level 0 (`compare`, `run_levels`, the measures)
-bodies      grid bars, plates and blocks with stiff regions and cracks, clamped and pulled (`block`)
 stress      the stress suite's extreme cases and their runner (`cases`, `run_case`)
 roundoff    round-off growth with levels and contrast (`run`, `markdown`)
 

@@ -30,10 +30,10 @@ import numpy as np
 
 import peri_cg as pc
 from peri_cg.coarsening.hierarchy import coarsen
+from peri_cg.examples import bb, block
 from peri_cg.solvers import stability
 from peri_cg.solvers.problem import solve
 from peri_cg.solvers.reference import reference_solution
-from peri_cg.studies.bodies import bb, block
 from peri_cg.studies.invariance import compare, displacement_difference, invariance_error, relative_difference
 
 N, H, LEVELS = 40, 0.025, 5

@@ -1,6 +1,6 @@
 """The stress suite's cases and runner: extreme bodies coarsened, solved on every level and checked.
 
-Every case (`cases()`, the catalogue) is a small body of studies.bodies (`block`: a 1D bar, 2D
+Every case (`cases()`, the catalogue) is a small body of peri_cg.examples (`block`: a 1D bar, 2D
 plate or 3D block on a grid) with its left end clamped and its right end pulled, optionally with a
 stiff region (`layer`, `inclusion`, ...) of another law (`bb(contrast)`) or a crack (`ring_crack`,
 `bar_crack`). `run_case` then
@@ -33,11 +33,11 @@ import numpy as np
 import peri_cg as pc
 from peri_cg.coarsening.hierarchy import coarsen
 from peri_cg.coarsening.selection import level_nodes
+from peri_cg.examples import (E0, Example, bar_crack, bb, block, inclusion, inclusion3d, layer, ring_crack,
+                              segment1d)
 from peri_cg.solvers import stability
 from peri_cg.solvers.problem import Displacement, Problem, solve
 from peri_cg.solvers.reference import reference_solution
-from peri_cg.studies.bodies import (E0, Setup, bar_crack, bb, block, inclusion, inclusion3d, layer, ring_crack,
-                                    segment1d)
 from peri_cg.studies.invariance import compare, displacement_difference, invariance_error
 
 TOL = 1e-8      # the invariance tolerance, and the stability checks' tolerance
@@ -49,7 +49,7 @@ TOL = 1e-8      # the invariance tolerance, and the stability checks' tolerance
 class Case:
     name: str
     group: str
-    build: object                 # () -> Setup
+    build: object                 # () -> Example
     levels: int = 3
     route: str = "direct"
     floating: str = "keep"
@@ -117,7 +117,7 @@ def run_case(case: Case, log=print) -> dict:
     return rec
 
 
-def _coarsen(case: Case, s: Setup, K0, rec: dict):
+def _coarsen(case: Case, s: Example, K0, rec: dict):
     """(hierarchy or None, problem): the problem gains a 'loose piece' condition with pin_loose."""
     problem = s.problem
     try:
