@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 import peri_cg as pc
-from peri_cg.coarsening.distributed import Discretization
 from peri_cg.coarsening.distributed_hierarchy import coarsen_distributed
 from peri_cg.coarsening.hierarchy import coarsen
 from peri_cg.linalg import petsc
 from peri_cg.model.assembly import stiffness_parts
+from peri_cg.model.discretization import Discretization
 from peri_cg.solvers.problem import Displacement, Force, Problem, solve
 
 pytestmark = [pytest.mark.mpi, pytest.mark.petsc]
@@ -76,7 +76,7 @@ def test_levels_equal_the_serial_localized_levels(PETSc, name):
             assert np.allclose(level.volumes, serial[m].volumes, rtol=1e-14, atol=0)
             assert _relative(level.K, serial[m].K) <= 1e-12  # level.K: gathered from the distributed Mat
             if m:
-                assert _relative(petsc.gather_matrix(level.transfer.P), serial[m].transfer.P) <= 1e-12
+                assert _relative(level.transfer.P.array, serial[m].transfer.P.array) <= 1e-12
                 # Held across the ranks: each rank has its own rows of P and K^m only.
                 first, stop = petsc.node_range(level.nodes.size, PETSc.COMM_WORLD)
                 assert level.operator.mat.getOwnershipRange() == (disc.dof * first, disc.dof * stop)
@@ -150,7 +150,7 @@ def test_first_guess_from_the_coarse_nodes_near_each_rank_equals_the_whole_level
     """P_0's weights at each rank's local nodes from the coarse nodes near them only
     (distributed.local_weights) equal those from the whole level: the nearest coarse nodes, ties
     (equidistant on the lattice) to the lower index, are the same."""
-    from peri_cg.coarsening.distributed import local_weights, patch_reach
+    from peri_cg.coarsening.layout import local_weights, patch_reach
     from peri_cg.coarsening.interpolation import TIE, linear_weights
     from peri_cg.coarsening.selection import level_nodes
 
@@ -235,7 +235,7 @@ def test_smoothed_levels_equal_the_serial_smoothed_levels(PETSc, name):
     """The smoothed method (coarsening/smoothed.py) across the ranks: P (with its Gershgorin
     damping reduced over the ranks) and K^m equal the serial ones to 1e-12, each rank holding its
     own rows."""
-    from peri_cg.coarsening.distributed_hierarchy import DistributedSmoothed, hierarchy_on, level0
+    from peri_cg.coarsening.distributed_hierarchy import hierarchy_on, level0
     from peri_cg.coarsening.smoothed import Smoothed
 
     disc, keep = _setup(name)
@@ -245,22 +245,22 @@ def test_smoothed_levels_equal_the_serial_smoothed_levels(PETSc, name):
     for sweeps in (0, 2):
         serial = coarsen(body, K0_serial, disc.dof, 2, keep, Smoothed(sweeps))
         K0, labels = level0(disc, PETSc.COMM_WORLD)
-        with hierarchy_on(disc, K0, labels, PETSc.COMM_WORLD, 2, keep, DistributedSmoothed(disc, sweeps)) as dist:
+        with hierarchy_on(disc, K0, labels, PETSc.COMM_WORLD, 2, keep, Smoothed(sweeps)) as dist:
             for m in (1, 2):
                 level = dist[m]
                 assert np.array_equal(level.nodes, serial[m].nodes)
-                assert _relative(petsc.gather_matrix(level.transfer.P), serial[m].transfer.P) <= 1e-12, (sweeps, m)
+                assert _relative(level.transfer.P.array, serial[m].transfer.P.array) <= 1e-12, (sweeps, m)
                 assert _relative(level.K, serial[m].K) <= 1e-12, (sweeps, m)
                 assert np.isclose(level.stats["omega"], serial[m].stats["omega"], rtol=1e-14, atol=0)
                 first, stop = petsc.node_range(body.n_nodes, PETSc.COMM_WORLD)
-                assert level.transfer.P.getOwnershipRange() == (disc.dof * first, disc.dof * stop)
+                assert level.transfer.P.mat.getOwnershipRange() == (disc.dof * first, disc.dof * stop)
 
 
 
 def test_multigrid_on_the_distributed_smoothed_hierarchy(PETSc):
     """PCMG on the distributed smoothed levels: the same iterations (to one) and solution as on the
     serial smoothed hierarchy, two-level [0, 1] and [0, 2]."""
-    from peri_cg.coarsening.distributed_hierarchy import DistributedSmoothed, hierarchy_on, level0
+    from peri_cg.coarsening.distributed_hierarchy import hierarchy_on, level0
     from peri_cg.coarsening.smoothed import Smoothed
     from peri_cg.solvers.multigrid import solve_multigrid, solve_multigrid_distributed
 
@@ -269,7 +269,7 @@ def test_multigrid_on_the_distributed_smoothed_hierarchy(PETSc):
     bonds = pc.cut(body, pc.find_bonds(body, disc.horizon), disc.cracks)
     serial = coarsen(body, pc.stiffness(body, bonds, disc.materials), disc.dof, 2, keep_all, Smoothed(1))
     K0, labels = level0(disc, PETSc.COMM_WORLD)
-    with hierarchy_on(disc, K0, labels, PETSc.COMM_WORLD, 2, keep_all, DistributedSmoothed(disc, 1)) as dist:
+    with hierarchy_on(disc, K0, labels, PETSc.COMM_WORLD, 2, keep_all, Smoothed(1)) as dist:
         for levels in ([0, 1], [0, 2]):
             mine, stats = solve_multigrid_distributed(dist, problem, PETSc.COMM_WORLD, levels=levels)
             want, want_stats = solve_multigrid(serial, problem, PETSc.COMM_SELF, levels=levels)
@@ -325,7 +325,8 @@ def test_the_distributed_implicit_level_is_the_exact_schur_complement(PETSc, nam
     """The matrix-free exact level on a distributed K^0 (inner CG across the ranks): its products
     equal the dense Schur complement's, and its solve and end forces the exact serial level's,
     to the inner tolerance; its transfer is the exact S."""
-    from peri_cg.coarsening.distributed_hierarchy import DistributedImplicit, hierarchy_on, level0
+    from peri_cg.coarsening.distributed_hierarchy import hierarchy_on, level0
+    from peri_cg.coarsening.implicit import Implicit
 
     disc, keep = _setup(name)
     body = disc.body
@@ -338,7 +339,7 @@ def test_the_distributed_implicit_level_is_the_exact_schur_complement(PETSc, nam
     comm = PETSc.COMM_WORLD
     K0, labels = level0(disc, comm)
     exact = coarsen(body, petsc.gather_matrix(K0), disc.dof, 1, keep_all, method="exact")
-    with hierarchy_on(disc, K0, labels, comm, 1, keep_all, DistributedImplicit(disc, tolerance=1e-11, radius=1)) as dist:
+    with hierarchy_on(disc, K0, labels, comm, 1, keep_all, Implicit(tolerance=1e-11, radius=1)) as dist:
         level = dist[1]
         assert np.array_equal(level.nodes, exact[1].nodes)
         star = exact[1].K
@@ -357,20 +358,18 @@ def test_thesymmetric_copy_of_a_level_takes_entries_outside_the_transposed_patte
     stored a few entries whose transposes they did not, 3D on 2 ranks): equal to the dense sum."""
     import scipy.sparse as sp
 
-    from peri_cg.coarsening.distributed import symmetric_copy
-
     n = 12
     rng = np.random.default_rng(3)
     dense = np.triu(rng.standard_normal((n, n)))  # entries above the diagonal only: not symmetric
     dense[np.abs(dense) < 0.5] = 0.0
     first, stop = petsc.node_range(n, PETSc.COMM_WORLD)
     K = petsc.matrix_from_rows(sp.csr_matrix(dense[first:stop]), n, 1, PETSc.COMM_WORLD)
-    with petsc.destroying(symmetric_copy(K)) as S:
+    with petsc.destroying(petsc.symmetric_copy(K)) as S:
         assert np.abs(petsc.gather_matrix(S).toarray() - 0.5 * (dense + dense.T)).max() <= 1e-15
 
 
 def test_the_distributed_transfer_restricts_with_the_transpose(PETSc):
-    """DistributedTransfer.restrict is P^T f: equal to the serial transfer's, and adjoint to
+    """A distributed SparseTransfer's restrict is P^T f: equal to the serial transfer's, and adjoint to
     prolong (f . P u = P^T f . u), to round-off."""
     disc, keep = _setup("plate-bb-crack")
     serial = _serial(disc, keep, 1, 2, 1)

@@ -88,7 +88,7 @@ def test_floating_pieces_are_kept_as_serially(PETSc):
 
 
 def test_masses_of_a_distributed_hierarchy_equal_the_serial_ones(PETSc):
-    from peri_cg.coarsening.distributed import Discretization
+    from peri_cg.model.discretization import Discretization
     from peri_cg.coarsening.distributed_hierarchy import coarsen_distributed
     from peri_cg.coarsening.hierarchy import coarsen
 

@@ -24,7 +24,6 @@ import pytest
 
 import peri_cg as pc
 from peri_cg.coarsening import METHODS, Coarsener, LevelBuild, coarsen, methods
-from peri_cg.coarsening.base import dense_galerkin
 from peri_cg.files import cache
 from peri_cg.linalg.operator import DenseOperator
 from peri_cg.model import pieces
@@ -52,7 +51,9 @@ def bodies():
 
 
 def variants(registry=METHODS):
-    return [(name, options) for name, cls in registry.items() for options in cls.EXAMPLES]
+    """Every scene method of the registry with each of its example option sets (a preconditioner's
+    hierarchy, uncertified, has its own tests: test_smoothed.py)."""
+    return [(name, options) for name, entry in registry.items() if entry.scene for options in entry.method.EXAMPLES]
 
 
 def variant_id(variant):
@@ -248,7 +249,7 @@ class NumpySchur(Coarsener):
         S = np.zeros((len(K), len(kept)))
         S[kept] = np.eye(len(kept))
         S[free] = -np.linalg.solve(K[np.ix_(free, free)], K[np.ix_(free, kept)])
-        return LevelBuild(dense_galerkin(S, fine.operator), DenseTransfer(S, m), {"error_bound": 0.0})
+        return LevelBuild(fine.operator.galerkin(DenseOperator(S)), DenseTransfer(S, m), {"error_bound": 0.0})
 
 
 class DenseTransfer:
@@ -268,11 +269,11 @@ class DenseTransfer:
         return self.S[fine_dofs]
 
     def galerkin(self, A):
-        return dense_galerkin(self.S, A)
+        return A.galerkin(DenseOperator(self.S))
 
 
 def test_a_new_method_registered_in_one_line_passes_the_contract(monkeypatch, tmp_path, PETSc):
-    monkeypatch.setitem(METHODS, "numpy_schur", NumpySchur)         # the one registry line
+    monkeypatch.setitem(METHODS, "numpy_schur", methods.Entry(NumpySchur))         # the one registry line
     assert isinstance(methods.from_scene({"levels": 2, "method": "numpy_schur"}), NumpySchur)
     for case in bodies()[:2]:
         hierarchy, problem = build(case, "numpy_schur", {})

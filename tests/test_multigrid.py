@@ -13,7 +13,8 @@ import peri_cg as pc
 from peri_cg.coarsening import coarsen
 from peri_cg.errors import InputError
 from peri_cg.model.assembly import stiffness_parts
-from peri_cg.solvers.multigrid import (PreconditionerLocalized, constrained_interpolation, krylov_solve,
+from peri_cg.coarsening.localized import Localized
+from peri_cg.solvers.multigrid import (constrained_interpolation, krylov_solve,
                                        solve_multigrid)
 from peri_cg.solvers.problem import Displacement, Force, Problem, solve
 
@@ -47,7 +48,7 @@ def setup(case, levels, radius=1):
     body, bonds, laws, dof = case()
     problem = clamped_and_pulled(body, dof)
     K0 = pc.stiffness(body, bonds, laws)
-    method = PreconditionerLocalized(radius=radius)
+    method = Localized(radius=radius, certify=False)
     hierarchy = coarsen(body, K0, dof, levels, problem.nodes_to_keep(), method,
                         parts=stiffness_parts(body, bonds, laws))
     return hierarchy, problem
@@ -105,7 +106,7 @@ def test_constrained_dofs_are_carried_by_identity(built):
     assert set(np.count_nonzero(rows, axis=1)) <= {0, 1} and set(rows[rows != 0]) == {1.0}
     # The free block is the Galerkin product of the free rows and columns of the hierarchy's P.
     free_f = np.setdiff1d(np.arange(fine.n_dofs), fixed_f)
-    P0 = hierarchy.transfer(1, 0).P
+    P0 = hierarchy.transfer(1, 0).P.array
     K = hierarchy[0].K
     expected = (P0[free_f][:, free_c].T @ K[free_f][:, free_f] @ P0[free_f][:, free_c]).toarray()
     assert np.allclose(G[np.ix_(free_c, free_c)], expected, rtol=0, atol=1e-12 * np.abs(expected).max())

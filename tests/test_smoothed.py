@@ -13,6 +13,7 @@ import scipy.sparse as sp
 import peri_cg as pc
 from peri_cg.coarsening import coarsen
 from peri_cg.coarsening.smoothed import DAMPING, Smoothed, gershgorin_bound, smoothed_prolongation
+from peri_cg.linalg.operator import as_operator
 from peri_cg.errors import InputError, SingularBlock
 from peri_cg.model.pieces import rigid_modes_matrix
 from peri_cg.solvers.multigrid import krylov_solve, solve_multigrid
@@ -37,7 +38,7 @@ def test_rigid_motions_are_exact_and_retained_rows_the_identity(case, sweeps):
     K0 = pc.stiffness(body, bonds, laws)
     hierarchy = coarsen(body, K0, dof, 1, method=Smoothed(sweeps))
     fine, coarse = hierarchy.levels[0], hierarchy[1]
-    P = coarse.transfer.P
+    P = coarse.transfer.P.array
     modes = rigid_modes_matrix(body.points, dof)
     coarse_modes = rigid_modes_matrix(body.points[coarse.nodes], dof, centre=body.points.mean(axis=0))
     assert np.abs(P @ coarse_modes - modes).max() < 1e-12 * np.abs(modes).max()
@@ -73,9 +74,10 @@ def test_the_damping_is_inside_jacobis_convergence_range():
     D = 1.0 / np.sqrt(K.diagonal()[rows])
     block = (D[:, None] * K[rows][:, rows].toarray() * D[None, :])
     top = np.linalg.eigvalsh(block)[-1]
-    bound = gershgorin_bound(K, free)
+    bound = gershgorin_bound(as_operator(K), free > 0)
     assert top <= bound < 2.5 * top  # an upper bound, and not a wild one
-    _, omega = smoothed_prolongation(K, sp.identity(K.shape[0], format="csr")[:, :40], np.arange(40), 1)
+    _, omega = smoothed_prolongation(as_operator(K), as_operator(sp.identity(K.shape[0], format="csr")[:, :40]),
+                                     free > 0, 1)
     assert omega * top <= DAMPING < 2.0
 
 
@@ -106,10 +108,10 @@ def test_bad_sweeps_are_named(sweeps):
 def test_an_excluded_dof_without_stiffness_is_refused():
     K = sp.csr_matrix(sp.diags([2.0, 0.0, 2.0, 2.0]))
     with pytest.raises(SingularBlock, match="without stiffness"):
-        smoothed_prolongation(K, sp.csr_matrix(np.ones((4, 1))), np.array([0]), 1)
+        smoothed_prolongation(as_operator(K), as_operator(sp.csr_matrix(np.ones((4, 1)))), np.arange(4) != 0, 1)
 
 
 def test_a_level_that_retains_every_dof_is_left_as_the_identity():
     K = sp.csr_matrix(sp.diags([2.0, 3.0, 4.0]) - 0.5 * sp.eye(3, k=1) - 0.5 * sp.eye(3, k=-1))
-    P, omega = smoothed_prolongation(K, sp.identity(3, format="csr"), np.arange(3), 2)
-    assert omega == 0.0 and (abs(P - sp.identity(3)) > 0).nnz == 0
+    P, omega = smoothed_prolongation(as_operator(K), as_operator(sp.identity(3, format="csr")), np.zeros(3, bool), 2)
+    assert omega == 0.0 and (abs(P.array - sp.identity(3)) > 0).nnz == 0

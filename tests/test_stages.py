@@ -171,18 +171,18 @@ def dummy_method(monkeypatch):
             if stride < 1:
                 raise InputError(f"stride must be >= 1, got {stride}", field="coarsening.stride")
 
-    monkeypatch.setitem(methods.METHODS, "dummy", Dummy)
-    monkeypatch.setitem(schema.SCHEMA["coarsening"][0], "method", (str, False, tuple(sorted(methods.METHODS))))
+    monkeypatch.setitem(methods.METHODS, "dummy", methods.Entry(Dummy))
+    monkeypatch.setitem(schema.SCHEMA["coarsening"][0], "method", (str, False, tuple(methods.scene_methods())))
     return Dummy
 
 
 @pytest.mark.parametrize("table, field, text", [
-    ({"method": "dummy", "route": "level"}, "coarsening.route", "only for method 'exact'"),
+    ({"method": "dummy", "schur_from": "previous_level"}, "coarsening.schur_from", "only for method 'exact'"),
     ({"stride": 2}, "coarsening.stride", "only for method 'dummy'"),
     ({"method": "dummy", "strid": 2}, "coarsening.strid", "unknown key; did you mean 'stride'?"),
     ({"method": "dummy", "stride": "2"}, "coarsening.stride", "must be an integer"),
-    ({"method": "nope", "route": "level"}, "coarsening.method", "'nope' is not one of"),
-    ({"route": "sideways"}, "coarsening.route", "is not one of ['direct', 'level']"),
+    ({"method": "nope", "schur_from": "previous_level"}, "coarsening.method", "'nope' is not one of"),
+    ({"schur_from": "sideways"}, "coarsening.schur_from", "is not one of ['level_0', 'previous_level']"),
 ], ids=["other-method's-key", "key-of-a-method-not-chosen", "typo", "type", "unknown-method", "choice"])
 def test_coarsening_keys_are_the_common_ones_and_the_methods(dummy_method, table, field, text):
     from peri_cg.app import scene
@@ -209,7 +209,7 @@ def test_the_method_and_its_options_come_from_the_scene(dummy_method):
 
 
 def test_the_cache_key_follows_the_method_and_its_options(dummy_method):
-    tables = {"default": {}, "direct": {"route": "direct"}, "level": {"route": "level"},
+    tables = {"default": {}, "level_0": {"schur_from": "level_0"}, "previous_level": {"schur_from": "previous_level"},
               "dummy": {"method": "dummy"}, "dummy-2": {"method": "dummy", "stride": 2}}
     keys = {}
     for name, table in tables.items():

@@ -38,7 +38,7 @@ class Model:
 
     def discretization(self):
         """What each rank of the distributed route builds its part of the model from."""
-        from peri_cg.coarsening.distributed import Discretization
+        from peri_cg.model.discretization import Discretization
 
         return Discretization(self.body, self.horizon, self.materials, self.cracks, self.volume_correction,
                               self.mixing)

@@ -11,7 +11,7 @@ import os
 
 from peri_cg.app.scene import Scene
 from peri_cg.app.stages.base import Remap, remapped
-from peri_cg.coarsening.methods import from_scene
+from peri_cg.coarsening.methods import DEFAULT_METHOD, METHODS, entry, from_scene, scene_methods
 from peri_cg.errors import InputError
 
 
@@ -89,10 +89,12 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
         stability, warn_only = True, stability.get("warn_only", False)
     else:
         stability, warn_only = bool(stability), False
-    if stability and levels > 0 and coarsening.get("method") == "implicit":
-        raise scene.error("outputs.stability", "the spectra need stored levels (shift and invert factors K^m), and the "
-                                               "implicit method's levels are matrix-free; use method 'localized' or "
-                                               "'exact' for the spectra, or drop outputs.stability")
+    method = coarsening.get("method", DEFAULT_METHOD)
+    if stability and levels > 0 and not entry(method).stored:
+        stored = " or ".join(repr(name) for name in scene_methods() if METHODS[name].stored)
+        raise scene.error("outputs.stability", f"the spectra need stored levels (shift and invert factors K^m), and the "
+                                               f"{method} method's levels are matrix-free; use method {stored} for the "
+                                               f"spectra, or drop outputs.stability")
     operators = set(solve) | (set(range(levels + 1)) if figure is not None or stability else set())
     if refine is not None:
         operators |= {0, refine["level"]}
@@ -137,11 +139,12 @@ def route(scene: Scene, plan: Plan, ranks: int) -> tuple[str, str]:
 def blockers(scene: Scene, plan: Plan) -> list[str]:
     """What of a scene the distributed route does not run (each with its field), in scene order."""
     coarsening = scene.section("coarsening")
-    method = coarsening.get("method", "exact")
+    method = coarsening.get("method", DEFAULT_METHOD)
     out = []
-    if plan.levels > 0 and method not in ("localized", "implicit"):
+    if plan.levels > 0 and not entry(method).distributed:
+        distributed = sorted(name for name in scene_methods() if METHODS[name].distributed)
         out.append(f"coarsening.method = {method!r} builds every level on each rank (the distributed route coarsens "
-                   f"with method 'localized' or 'implicit')")
+                   f"with method {' or '.join(repr(name) for name in distributed)})")
     replicated_only = {"outputs.error_vs_runtime": plan.error_vs_runtime,
                        "outputs.hierarchy_file": plan.hierarchy_file,
                        "[dynamics]": plan.dynamics is not None}

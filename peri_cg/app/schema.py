@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from peri_cg.coarsening.methods import METHODS, from_scene
+from peri_cg.coarsening.methods import DEFAULT_METHOD, METHODS, scene_methods
 from peri_cg.coarsening.selection import FLOATING
 from peri_cg.dynamics.approximations import APPROXIMATIONS
 from peri_cg.dynamics.integrators import INTEGRATORS
@@ -60,7 +60,7 @@ SCHEMA: dict[str, Any] = {
     "boundary": ([{"region": (str, True, None), "displacement": (list, False, None), "force": (list, False, None),
                    "force_density": (list, False, None)}], False),
     # The common keys; the chosen method's own keys (its SCHEMA) are added by `coarsening_schema`.
-    "coarsening": ({"levels": (int, True, None), "method": (str, False, tuple(sorted(METHODS))),
+    "coarsening": ({"levels": (int, True, None), "method": (str, False, tuple(scene_methods())),
                     "keep": (list, False, None), "floating": (str, False, FLOATING)}, False),
     "outputs": ({"dir": (str, False, None), "solve_levels": (list, False, None), "invariance": (bool, False, None),
                  "tolerance": (NUM, False, None),
@@ -238,10 +238,10 @@ def coarsening_schema(table: dict, source: str) -> dict:
     common = SCHEMA["coarsening"][0]
     given = {"method": table["method"]} if "method" in table else {}
     _check(given, {"method": common["method"]}, "coarsening.", source)
-    name = given.get("method", from_scene({}).name)  # the default method is from_scene's
-    own = METHODS[name].SCHEMA
+    name = given.get("method", DEFAULT_METHOD)
+    own = METHODS[name].method.SCHEMA
     for key in table:
-        owners = [other for other, cls in sorted(METHODS.items()) if key in cls.SCHEMA]
+        owners = [other for other, found in sorted(METHODS.items()) if found.scene and key in found.method.SCHEMA]
         if key not in common and key not in own and owners:
             raise SceneError(f"{source}: coarsening.{key}: is a setting only for method "
                              f"{' or '.join(repr(owner) for owner in owners)}, and this scene's method is "

@@ -31,8 +31,9 @@ import dataclasses
 from typing import Any, ClassVar, Protocol
 
 import numpy as np
+import scipy.sparse as sp
 
-from peri_cg.linalg.operator import DenseOperator, LevelOperator
+from peri_cg.linalg.operator import LevelOperator, SparseOperator, as_operator
 
 
 class Transfer(Protocol):
@@ -75,6 +76,7 @@ class Coarsener:
             raise InputError(f"coarsening method {self.name!r} has no option {unknown[0]!r}; its options are "
                              f"{sorted(self.SCHEMA)}", field=f"coarsening.{unknown[0]}")
         self.options = dict(options)
+        self.built: list[LevelOperator] = []  # what build() made that release() destroys (distributed Mats)
 
     def build(self, hierarchy, m: int) -> LevelBuild:
         raise NotImplementedError
@@ -112,7 +114,11 @@ class Coarsener:
         return cls(**{key: value.item() if value.ndim == 0 else value for key, value in fields.items()})
 
     def release(self):
-        """Free what the method holds (factorizations); the hierarchy calls it when it is closed."""
+        """Free what the method holds (the operators in `built`, factorizations); the hierarchy
+        calls it when it is closed."""
+        for op in self.built:
+            op.destroy()
+        self.built = []
 
     def transfer_from_cache(self, arrays: dict, m: int):
         """The transfer of level m from the arrays its `cache_arrays()` wrote (None: not cached)."""
@@ -152,8 +158,53 @@ class Composed:
         return A
 
 
-def dense_galerkin(S: np.ndarray, A: LevelOperator) -> DenseOperator:
-    """S^T A S for a dense S (A any operator)."""
-    AS = A @ S
-    G = S.T @ AS
-    return DenseOperator(0.5 * (G + G.T))
+class SparseTransfer:
+    """P (a sparse LevelOperator on any backend) from level `coarse` to level `fine`: the transfer
+    of every method that builds a level as P^T K^0 P (localized, smoothed)."""
+
+    def __init__(self, P: LevelOperator, fine: int, coarse: int):
+        self.P, self.fine, self.coarse = P, fine, coarse
+
+    def prolong(self, u_coarse: np.ndarray) -> np.ndarray:
+        return self.P @ np.asarray(u_coarse, dtype=float)
+
+    def restrict(self, f_fine: np.ndarray) -> np.ndarray:
+        return self.P.transpose_apply(f_fine)
+
+    def matrix(self) -> np.ndarray:
+        return self.P.to_dense()
+
+    def rows(self, fine_dofs: np.ndarray) -> np.ndarray:
+        return self.P.dense_rows(fine_dofs)
+
+    def galerkin(self, A: LevelOperator) -> LevelOperator:
+        return as_operator(A).galerkin(self.P)
+
+    def cache_arrays(self) -> dict:
+        P = self.P.array
+        return {"P_data": P.data, "P_indices": P.indices, "P_indptr": P.indptr,
+                "P_shape": np.asarray(P.shape, dtype=np.int64)}
+
+
+def transfer_from_cache(arrays: dict, m: int) -> SparseTransfer:
+    """The SparseTransfer of level m from its `cache_arrays`."""
+    P = sp.csr_matrix((arrays["P_data"], arrays["P_indices"], arrays["P_indptr"]),
+                      shape=tuple(int(s) for s in arrays["P_shape"]))
+    return SparseTransfer(SparseOperator(P), 0, m)
+
+
+def from_level_0(hierarchy, fine: int, coarse: int) -> SparseTransfer:
+    """The transfer of a method that builds every level from level 0 (P = P^{0<-coarse}): P
+    itself, or its rows at the nodes of level `fine`."""
+    transfer = hierarchy[coarse].transfer
+    if fine == 0:
+        return transfer
+    level0 = hierarchy.levels[0]
+    return SparseTransfer(transfer.P.row_block(level0.dofs(hierarchy.levels[fine].nodes)), fine, coarse)
+
+
+def dense_galerkin(S: np.ndarray, A: LevelOperator) -> LevelOperator:
+    """S^T A S for a dense S (A any operator): the operator's own Galerkin product."""
+    from peri_cg.linalg.operator import DenseOperator
+
+    return as_operator(A).galerkin(DenseOperator(S))

@@ -24,6 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from peri_cg.coarsening.base import Coarsener
+from peri_cg.coarsening.layout import Replicated
 from peri_cg.coarsening.methods import make
 from peri_cg.coarsening.selection import Selection, level_nodes
 from peri_cg.errors import InputError
@@ -121,11 +122,14 @@ class Hierarchy:
     `comm` is the communicator the hierarchy's PETSc work runs on (None: each process holds every
     level, as the exact method does today). `mass0`, the level-0 nodal masses (rho V), enables
     `mass`. `close()` (or ``with``) frees what the method holds (factorizations) at once.
+    `layout` says where level 0 lives (coarsening/layout.py: `Replicated`, the default, or
+    `Distributed`); the methods build every level through it.
     """
 
     def __init__(self, body: Body, levels: list[Level], method: Coarsener, comm=None,
-                 mass0: np.ndarray | None = None, parts=None):
+                 mass0: np.ndarray | None = None, parts=None, layout=None):
         self.body = body
+        self.layout = layout or Replicated()
         self.parts = parts  # K^0 in rank-one parts (model.assembly.StiffnessParts), for local methods
         self.levels = levels
         self.method = method
@@ -156,6 +160,7 @@ class Hierarchy:
 
     def close(self):
         self.method.release()
+        self.layout.release()
 
     def _build(self, m: int):
         from petsc4py import PETSc

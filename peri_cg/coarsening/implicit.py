@@ -15,14 +15,12 @@ localized builder's certified lambda_min and the Gershgorin bound on lambda_max)
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
-from peri_cg.coarsening.base import Coarsener, LevelBuild, dense_galerkin
-from peri_cg.coarsening.localized import Builder
+from peri_cg.coarsening.base import Coarsener, LevelBuild
+from peri_cg.coarsening.localized import Localized
 from peri_cg.errors import InputError
-from peri_cg.linalg.bounds import certified_lambda_min
 from peri_cg.linalg.implicit import ImplicitSchur
-from peri_cg.linalg.operator import SparseOperator
+from peri_cg.linalg.operator import DenseOperator, as_operator
 
 
 class Implicit(Coarsener):
@@ -46,15 +44,19 @@ class Implicit(Coarsener):
         return {"bytes": 12.0 * nonzeros0 * 4, "flops": 10 * 30 * 2.0 * nonzeros0 + 2500.0 * n_m ** 1.5}
 
     def build(self, hierarchy, m: int) -> LevelBuild:
-        if hierarchy.parts is None:
-            raise InputError("the implicit method needs the stiffness in rank-one parts for its preconditioner: "
-                             "pass parts=model.assembly.stiffness_parts(body, bonds, laws) to coarsen")
-        builder = Builder.for_level(hierarchy, m)
-        P = builder.prolongation(self.radius)
-        preconditioner = SparseOperator(sp.csr_matrix(P.T @ builder.K @ P))
-        op = ImplicitSchur(builder.K, builder.kept, preconditioner, self.tolerance, f"implicit_l{m}_inner_")
-        K_ff = op.K_ff.array
-        return self.built_level(op, m, certified_lambda_min(K_ff), float(abs(K_ff).sum(axis=1).max()))
+        """On any layout: the preconditioner is the localized level at `radius` without its
+        certificate (coarsening/localized.py), the inner solves run on K^0's communicator."""
+        level0 = hierarchy.levels[0]
+        localized = Localized(radius=self.radius, certify=False)
+        P, _ = localized.prolongation(hierarchy, m, self.radius)
+        try:
+            preconditioner = level0.operator.galerkin(P)
+        finally:
+            P.destroy()
+        self.built.append(preconditioner)
+        op = ImplicitSchur(level0.operator, level0.dofs(hierarchy.levels[m].nodes), preconditioner, self.tolerance,
+                           f"implicit_l{m}_inner_")
+        return self.built_level(op, m, op.K_ff.certified_lambda_min(), op.K_ff.norm_inf())
 
     def built_level(self, op: ImplicitSchur, m: int, lam_min: float, gershgorin: float) -> LevelBuild:
         """The built level of the matrix-free `op` (kept for `release`), with its bound from a
@@ -70,6 +72,7 @@ class Implicit(Coarsener):
         return hierarchy[coarse].transfer
 
     def release(self):
+        super().release()
         for op in self._operators:
             op.destroy()
         self._operators.clear()
@@ -113,4 +116,4 @@ class ImplicitTransfer:
         return out
 
     def galerkin(self, A):
-        return dense_galerkin(self.matrix(), A)
+        return as_operator(A).galerkin(DenseOperator(self.matrix()))

@@ -47,13 +47,11 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
-from peri_cg.coarsening.base import Coarsener, LevelBuild
-from peri_cg.coarsening.interpolation import TIE, first_guess
+from peri_cg.coarsening.base import Coarsener, LevelBuild, SparseTransfer, from_level_0, transfer_from_cache
+from peri_cg.coarsening.layout import free_mask
 from peri_cg.coarsening.patches import (BATCH_ENTRIES, DENSE_PATCH, PatchFactors, assemble_triplets, cell_keys,
                                         gather_rows, row_entries)
 from peri_cg.errors import InputError
-from peri_cg.linalg.bounds import certified_lambda_min, largest_eigenvalue, norm_upper
-from peri_cg.linalg.operator import LevelOperator, SparseOperator, as_operator
 
 log = logging.getLogger(__name__)
 DEFAULT_RADIUS = 4
@@ -65,13 +63,20 @@ ROUNDOFF = 100 * np.finfo(float).eps
 
 
 class Localized(Coarsener):
+    """The localized method on any layout (coarsening/layout.py): the patches' correctors through
+    the layout, K^m and the certificate through the operator interface. `certify=False` (not a
+    scene key) leaves out the certificate: what a preconditioner's hierarchy needs (CG with
+    Galerkin coarse levels converges whatever the error of K^m, and the certificate's eigenvalue
+    bounds cost more than the patch solves); a `tolerance` needs it, and keeps it."""
+
     name = "localized"
     SCHEMA = {"radius": (int, False, None), "tolerance": ((int, float), False, None),
               "group": (int, False, None)}
     EXAMPLES = [{"radius": 2}, {"tolerance": 1e-8}]
     needs_parts = True
 
-    def __init__(self, radius: int | None = None, tolerance: float | None = None, group: int | None = None):
+    def __init__(self, radius: int | None = None, tolerance: float | None = None, group: int | None = None,
+                 certify: bool = True):
         given = {k: v for k, v in dict(radius=radius, tolerance=tolerance, group=group).items() if v is not None}
         super().__init__(**given)
         if radius is not None and tolerance is not None:
@@ -86,24 +91,62 @@ class Localized(Coarsener):
                              field="coarsening.tolerance")
         self.radius = None if radius is None else int(radius)
         self.tolerance = None if tolerance is None else float(tolerance)
-        self.group = group
+        self.group = None if group is None else int(group)
+        self.certify = bool(certify) or self.tolerance is not None
+        self._builder = (None, None)  # (a layout's patches, their Builder): reused while the patches are
+        self._lambda_min: dict[int, float] = {}
 
     def build(self, hierarchy, m: int) -> LevelBuild:
-        if hierarchy.parts is None:
-            raise InputError("the localized method needs the stiffness in rank-one parts: pass "
-                             "parts=model.assembly.stiffness_parts(body, bonds, laws) to coarsen")
-        builder = Builder.for_level(hierarchy, m)
+        def attempt(radius):
+            P, stats = self.prolongation(hierarchy, m, radius)
+            K, bounds = self.galerkin_level(hierarchy, m, P)
+            return (P, K), dict(stats, **bounds)
+
         if self.tolerance is None:
-            radius = self.radius or DEFAULT_RADIUS
-            P, stats = builder.prolongation(radius, self.group), None
+            (P, K), stats = attempt(self.radius or DEFAULT_RADIUS)
         else:
-            P, stats = self._search(builder)
-        if stats is None:  # the search's last try is its choice: its bounds already left K^m
-            stats = builder.bounds(P)
-        K = builder.coarse
-        stats.update(patch_seconds=builder.seconds, nonzeros_P=int(P.nnz), patch_factorizations=builder.factors.misses,
-                     patch_reuses=builder.factors.hits)
-        return LevelBuild(SparseOperator(K), LocalizedTransfer(P, 0, m), stats)
+            (P, K), stats = search_radius(attempt, self.tolerance, m,
+                                          discard=lambda built: (built[0].destroy(), built[1].destroy()))
+        self.built += [P, K]
+        return LevelBuild(K, SparseTransfer(P, 0, m), stats)
+
+    def prolongation(self, hierarchy, m: int, radius: int):
+        """(P = P_0 + sum_G Q_G as an operator on the hierarchy's layout, its stats)."""
+        group = self.group or max(1, radius // 2)
+        layout, body = hierarchy.layout, hierarchy.body
+        patches = layout.patches(hierarchy, m, radius, group)
+        if self._builder[0] is not patches:
+            self._builder = (patches, Builder(patches, body.h * 2**m, body.points.min(axis=0), m,
+                                              hierarchy.levels[0].dof))
+        builder = self._builder[1]
+        P = layout.prolongation(patches, builder.correction(radius, group))
+        return P, {"radius": radius, "group": group, "patch_seconds": builder.seconds, "nonzeros_P": P.nonzeros,
+                   "patch_factorizations": builder.factors.misses, "patch_reuses": builder.factors.hits}
+
+    def galerkin_level(self, hierarchy, m: int, P):
+        """(K^m = P^T K^0 P, its certified bounds (module docstring) unless `certify` is off)."""
+        K0 = hierarchy.levels[0].operator
+        KP = K0.matmult(P)  # the certificate's residual R = (K^0 P)_f too
+        try:
+            K = K0.galerkin(P, KP)
+            if not self.certify:
+                return K, {"error_bound": float("nan")}
+            free = free_mask(hierarchy, m)
+            norm_R = KP.norm_upper(free)
+        finally:
+            KP.destroy()
+        top = K.largest_eigenvalue()  # a Ritz value (Krylov-Schur): it lies below lambda_max(K^m)
+        return K, dict(certificate(norm_R, self.lambda_min(hierarchy, m, free), top), lambda_max=top)
+
+    def lambda_min(self, hierarchy, m: int, free: np.ndarray) -> float:
+        """Certified lower bound of lambda_min(K_ff), once per level (it does not depend on P)."""
+        if m not in self._lambda_min:
+            K_ff = hierarchy.levels[0].operator.block(np.flatnonzero(free), np.flatnonzero(free))
+            try:
+                self._lambda_min[m] = K_ff.certified_lambda_min()
+            finally:
+                K_ff.destroy()
+        return self._lambda_min[m]
 
     def estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
         """Sparse: a coarse row couples the nodes within about 2 (radius + 1) coarse cells, P's rows
@@ -124,14 +167,6 @@ class Localized(Coarsener):
         return {"bytes": 12.0 * nonzeros * fill, "flops": 2500.0 * (nonzeros / max(nonzeros0 / n0, 1.0)) ** (
             1.5 if dim <= 2 else 2.0)}
 
-    def _search(self, builder: Builder):
-        """The serial radius search (`search_radius`) on this level's builder."""
-        def attempt(radius):
-            P = builder.prolongation(radius, self.group)
-            return P, builder.bounds(P)
-
-        return search_radius(attempt, self.tolerance, builder.m)
-
     def work_error_bound(self, hierarchy, m: int, u: np.ndarray) -> float:
         """u^T (K^m - K*) u = (D u)^T K_ff (D u) = ||K_ff^-1/2 R u||^2 <= ||R u||^2 / lambda_min(K_ff):
         relative to u^T K^m u. Evaluated at the level's own solution u (for the exact level's
@@ -142,53 +177,31 @@ class Localized(Coarsener):
         lam = level.stats.get("lambda_min_ff")
         if not lam:
             return float(level.stats.get("error_bound", 0.0))
-        K0 = hierarchy.levels[0].operator
         u = np.asarray(u, dtype=float).ravel()
-        P = level.transfer.P
-        free = np.ones(K0.n, dtype=bool)
-        free[hierarchy.levels[0].dofs(level.nodes)] = False
-        Ru = (K0 @ (P @ u))[free]
+        Ru = (hierarchy.levels[0].operator @ level.transfer.prolong(u))[free_mask(hierarchy, m)]
         work = float(u @ (level.operator @ u))
         return float(Ru @ Ru / lam / work) + ROUNDOFF if work > 0 else float("inf")
 
-    def transfer_from_cache(self, arrays: dict, m: int) -> LocalizedTransfer:
-        P = sp.csr_matrix((arrays["P_data"], arrays["P_indices"], arrays["P_indptr"]),
-                          shape=tuple(int(s) for s in arrays["P_shape"]))
-        return LocalizedTransfer(P, 0, m)
+    def transfer_from_cache(self, arrays: dict, m: int) -> SparseTransfer:
+        return transfer_from_cache(arrays, m)
 
-    def transfer(self, hierarchy, fine: int, coarse: int) -> LocalizedTransfer:
+    def transfer(self, hierarchy, fine: int, coarse: int) -> SparseTransfer:
         """P from level `coarse` to level 0, or its rows at the nodes of level `fine`."""
-        P = hierarchy[coarse].transfer.P
-        if fine == 0:
-            return hierarchy[coarse].transfer
-        level0, lf = hierarchy.levels[0], hierarchy.levels[fine]
-        return LocalizedTransfer(P[level0.dofs(lf.nodes)], fine, coarse)
-
-
-def serial_first_guess(hierarchy, m: int) -> tuple[sp.csr_matrix, np.ndarray, sp.csr_matrix]:
-    """(K^0 in scipy, the retained DOFs of level m, P_0) of a replicated hierarchy: what the serial
-    localized and smoothed methods start from."""
-    level0, coarse = hierarchy.levels[0], hierarchy.levels[m]
-    body = hierarchy.body
-    kept = level0.dofs(coarse.nodes)
-    P0 = first_guess(body.points[coarse.nodes], body.points, kept, np.arange(len(kept)), level0.dof, TIE * body.h)
-    return sp.csr_matrix(level0.operator.array), kept, P0
+        return from_level_0(hierarchy, fine, coarse)
 
 
 class Builder:
-    """The pieces of one level's prolongation: interpolation, cell groups, patches and solves.
+    """The patch correctors of one process's share of a level (a layout's `Patches`): cell
+    groups, patches and their solves.
 
-    K        the level-0 stiffness on the nodes at hand (scipy CSR): the whole body, or one rank's
-             local body (coarsening/distributed.py), whose rows are exact on every patch
-    points   their coordinates;  kept: the rows of P that are retained DOFs (identity rows)
-    P0       the first guess (`first_guess`), columns = the level-m DOFs
-    parts    the rank-one terms whose correctors this builder computes (all, or one rank's)
+    patches  K (scipy CSR, exact on every patch), points, kept (identity rows of P), P0 (the first
+             guess, columns = the level-m DOFs), parts (the rank-one terms of the groups handled here)
     cell     the level-m cell size 2^m h;  origin: the corner of the grid of cells (the body's)
     """
 
-    def __init__(self, K: sp.csr_matrix, points: np.ndarray, kept: np.ndarray, P0: sp.csr_matrix, parts,
-                 cell: float, origin: np.ndarray, m: int, dof: int):
-        self.K, self.points, self.kept, self.P0, self.parts = K, points, kept, P0, parts
+    def __init__(self, patches, cell: float, origin: np.ndarray, m: int, dof: int):
+        K, kept, P0, parts = patches.K, patches.kept, patches.P0, patches.parts
+        self.K, self.points, self.kept, self.P0, self.parts = K, patches.points, kept, P0, parts
         self.m, self.dof, self.cell, self.origin = m, dof, cell, origin
         is_free = np.ones(K.shape[0], dtype=bool)
         is_free[kept] = False
@@ -201,19 +214,6 @@ class Builder:
         self._position = np.full(K.shape[0], -1, dtype=np.int64)  # scratch of `_block`, all -1 between uses
         self.seconds = 0.0
         self.factors = PatchFactors()
-        self._lambda_min = None
-        self.coarse = None  # K^m of the last P the bounds saw
-
-    @classmethod
-    def for_level(cls, hierarchy, m: int) -> "Builder":
-        """The serial route: the replicated level 0 of `hierarchy` and all its terms."""
-        body, dof = hierarchy.body, hierarchy.levels[0].dof
-        K, kept, P0 = serial_first_guess(hierarchy, m)
-        return cls(K, body.points, kept, P0, hierarchy.parts, body.h * 2**m, body.points.min(axis=0), m, dof)
-
-    def prolongation(self, radius: int, group: int | None = None) -> sp.csr_matrix:
-        """P = P_0 + sum_G Q_G with patches of `radius` level-m cells around each group G."""
-        return sp.csr_matrix(self.P0 + self.correction(radius, group))
 
     def correction(self, radius: int, group: int | None = None) -> sp.csr_matrix:
         """sum_G Q_G over the groups of this builder's terms (rows: its nodes' DOFs)."""
@@ -279,24 +279,6 @@ class Builder:
             position[dofs] = -1
         return out
 
-    def lambda_min(self) -> float:
-        """Certified lower bound of lambda_min(K_ff), computed once per level (it does not depend on P)."""
-        if self._lambda_min is None:
-            self._lambda_min = certified_lambda_min(self.K[self.free][:, self.free])
-        return self._lambda_min
-
-    def bounds(self, P: sp.csr_matrix) -> dict:
-        """The certified relative error bound of K^m = P^T K P (see the module docstring); leaves
-        K^m in `coarse`."""
-        KP = sp.csr_matrix(self.K @ P)
-        R = KP[self.free]
-        norm_R = norm_upper(R)
-        lam_min = self.lambda_min()
-        K = sp.csr_matrix(P.T @ KP)
-        self.coarse = sp.csr_matrix(0.5 * (K + K.T))
-        top = largest_eigenvalue(K)  # a Ritz value (Krylov-Schur): it lies below lambda_max(K^m)
-        return certificate(norm_R, lam_min, top)
-
 
 def search_radius(attempt, tolerance: float, m: int, discard=None):
     """The smallest tried radius whose bound meets `tolerance` (or MAX_RADIUS): radius 2, then the
@@ -337,29 +319,3 @@ def certificate(norm_R: float, lam_min: float, top: float) -> dict:
     return {"error_bound": float(relative), "error_bound_absolute": float(absolute),
             "transfer_bound": float(norm_R / lam_min), "lambda_min_ff": float(lam_min),
             "residual_norm": float(norm_R)}
-
-
-class LocalizedTransfer:
-    """P (sparse) from level `coarse` to level `fine`."""
-
-    def __init__(self, P: sp.csr_matrix, fine: int, coarse: int):
-        self.P, self.fine, self.coarse = sp.csr_matrix(P), fine, coarse
-
-    def prolong(self, u_coarse: np.ndarray) -> np.ndarray:
-        return self.P @ np.asarray(u_coarse, dtype=float)
-
-    def restrict(self, f_fine: np.ndarray) -> np.ndarray:
-        return self.P.T @ np.asarray(f_fine, dtype=float)
-
-    def matrix(self) -> np.ndarray:
-        return self.P.toarray()
-
-    def rows(self, fine_dofs: np.ndarray) -> np.ndarray:
-        return self.P[np.asarray(fine_dofs)].toarray()
-
-    def galerkin(self, A: LevelOperator) -> LevelOperator:
-        return as_operator(self.P.T @ (as_operator(A) @ self.P))
-
-    def cache_arrays(self) -> dict:
-        return {"P_data": self.P.data, "P_indices": self.P.indices, "P_indptr": self.P.indptr,
-                "P_shape": np.asarray(self.P.shape, dtype=np.int64)}

@@ -27,7 +27,7 @@ One uncompressed NumPy ``.npz`` archive (`np.savez`, read with ``allow_pickle=Fa
 ``model_key``            unicode scalar: the content key of the model (files/trust.py `model_key`:
                          body, bonds, laws, K^0), when the writer gave it
 ``method``               unicode scalar: the coarsening method's registered name ("exact", ...)
-``method/<field>``       the method's own fields (`Coarsener.cache_fields`; exact: ``route``)
+``method/<field>``       the method's own fields (`Coarsener.cache_fields`; exact: ``schur_from``)
 ``n_levels``             int64 scalar
 ``level<m>/index``       int64 scalar m
 ``level<m>/nodes``       (n_m,) level-0 indices of the nodes of level m
@@ -338,6 +338,6 @@ def _fields(arrays: dict, prefix: str) -> dict:
 
 def _method(arrays: dict):
     name = str(arrays["method"])
-    if name not in METHODS:
+    if name not in METHODS or not METHODS[name].scene:
         raise InputError(f"unknown method {name!r}")
-    return METHODS[name].from_cache(_fields(arrays, "method/"))
+    return METHODS[name].method.from_cache(_fields(arrays, "method/"))

@@ -211,3 +211,34 @@ def matrix_from_triplets(rows: np.ndarray, cols: np.ndarray, values: np.ndarray,
     A = PETSc.Mat().createAIJ(((r1 - r0, n_rows), (c1 - c0, n_cols)), bsize=block_size, csr=csr, comm=comm)
     A.assemble()
     return A
+
+
+def symmetric_copy(K):
+    """(K + K^T) / 2 as a new Mat, K destroyed: a product P^T A P is symmetric only to round-off,
+    and on several ranks it keeps the product's intermediate data for reuse (P^T and K P: 300 MB
+    per rank on a 147k-DOF plate, measured), which a level that is built once does not need. The
+    sum is formed in the transpose (a new Mat without those data), in place where K's stored
+    pattern lies in K^T's (it is symmetric in exact arithmetic; on 2 ranks in 3D a few stored
+    entries of the product were not, measured), with the entries outside it inserted."""
+    PETSc = _petsc()
+    S = K.transpose(PETSc.Mat())  # with out=: 3.18 transposes in place otherwise
+    S.setOption(PETSc.Mat.Option.NEW_NONZERO_ALLOCATION_ERR, False)
+    with destroying(K):
+        S.axpy(1.0, K, structure=PETSc.Mat.Structure.SUBSET_NONZERO_PATTERN)
+    S.scale(0.5)
+    return S
+
+
+def release_freed_memory() -> None:
+    """Give the heap memory freed by a level's build back to the system (glibc's malloc_trim): the
+    patch loop's many small arrays fragment the heap, and glibc would otherwise keep what they
+    freed (on a 147k-DOF plate, 580 MB of a rank's 1.1 GB after level 1), so that every later peak
+    would sit on top of it. A no-op where there is no glibc."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        ctypes.CDLL(name).malloc_trim(0)
+    except (OSError, AttributeError, TypeError):
+        pass

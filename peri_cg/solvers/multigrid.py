@@ -51,11 +51,8 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 
-from peri_cg.coarsening.base import LevelBuild
-from peri_cg.coarsening.localized import DEFAULT_RADIUS, Builder, Localized, LocalizedTransfer
 from peri_cg.errors import InputError, SolverError
 from peri_cg.linalg import petsc as pp
-from peri_cg.linalg.operator import SparseOperator
 from peri_cg.solvers.problem import Displacement, Problem, Solution, petsc_failure
 from peri_cg.solvers.systems import in_place_system
 
@@ -63,24 +60,6 @@ KRYLOV_DEFAULTS = {"ksp_type": "cg", "ksp_norm_type": "unpreconditioned", "ksp_m
 MG_DEFAULTS = {"pc_mg_galerkin": "both", "mg_levels_ksp_type": "richardson", "mg_levels_pc_type": "sor",
                "mg_levels_ksp_max_it": "1", "mg_coarse_ksp_type": "preonly", "mg_coarse_pc_type": "cholesky",
                "mg_coarse_pc_factor_mat_solver_type": "mumps"}
-
-
-class PreconditionerLocalized(Localized):
-    """The localized method at a fixed radius without its error certificate: P and K^m = P^T K P
-    only, what a preconditioner needs (CG with Galerkin coarse levels converges whatever the
-    error of K^m; the certificate's eigenvalue bounds cost more than the patch solves).
-    With a `tolerance`, the radius search needs the certificate: the full method runs."""
-
-    name = "localized_preconditioner"
-
-    def build(self, hierarchy, m: int) -> LevelBuild:
-        if self.tolerance is not None:
-            return super().build(hierarchy, m)
-        builder = Builder.for_level(hierarchy, m)
-        P = builder.prolongation(self.radius or DEFAULT_RADIUS, self.group)
-        K = sp.csr_matrix(P.T @ builder.K @ P)
-        stats = {"error_bound": float("nan"), "patch_seconds": builder.seconds, "nonzeros_P": int(P.nnz)}
-        return LevelBuild(SparseOperator(0.5 * (K + K.T)), LocalizedTransfer(P, 0, m), stats)
 
 
 @contextlib.contextmanager
@@ -104,7 +83,7 @@ def constrained_interpolation(hierarchy, problem: Problem, fine: int, coarse: in
     """P~ from level `coarse` to level `fine` (see the module docstring): free rows and columns of
     the hierarchy's transfer, the identity between the constrained DOFs of the two levels."""
     transfer = hierarchy.transfer(coarse, fine)
-    P = sp.coo_matrix(transfer.P if hasattr(transfer, "P") else transfer.matrix())
+    P = sp.coo_matrix(transfer.P.array if hasattr(transfer, "P") else transfer.matrix())
     lf, lc = hierarchy.levels[fine], hierarchy.levels[coarse]
     rows, cols, data = _free_entries(P.row, P.col, P.data, problem, lf, lc)
     i_rows, i_cols = _constrained_identity(problem, lf, lc)
@@ -307,7 +286,7 @@ def distributed_constrained_interpolation(hierarchy, problem: Problem, fine: int
     by the node ranges of the two levels."""
     lf, lc = hierarchy[fine], hierarchy[coarse]
     dof = lc.dof
-    P = lc.transfer.P
+    P = lc.transfer.P.mat
     first, _ = P.getOwnershipRange()
     indptr, indices, data = P.getValuesCSR()
     rows = first + np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))

@@ -2,7 +2,7 @@
 
 Every rank builds only its part of the model: its owned nodes and their ghosts, with the bonds
 among them cut by the cracks (model/partition.py), then the rows of K^0 it owns, and its share of
-every localized level (coarsening/distributed.py, distributed_hierarchy.py). No rank holds all of the bonds, of K^0, of P
+every level (coarsening/layout.py, distributed_hierarchy.py). No rank holds all of the bonds, of K^0, of P
 or of K^m; each rank decides the node selection of its owned nodes (coarsening/distributed_selection.py).
 The body's coordinates and volumes and the levels' node sets are replicated (O(N) numbers). The
 later stages read the hierarchy as any other: ``hierarchy[m]`` is a Level on the distributed K^m.
@@ -36,7 +36,7 @@ def run_model(context: Context) -> None:
 
 def run_assemble(context: Context) -> None:
     """The owned rows of K^0 (a PETSc Mat across the ranks); the local model is dropped after."""
-    from peri_cg.coarsening.distributed import release_freed_memory
+    from peri_cg.coarsening.layout import release_freed_memory
     from peri_cg.model import partition
 
     model = context.model
@@ -48,13 +48,9 @@ def run_assemble(context: Context) -> None:
 
 def run_coarsen(context: Context, masses: np.ndarray) -> None:
     """The hierarchy over K^0: node sets of every level; operators built by the coarsen stage."""
-    from peri_cg.coarsening.distributed_hierarchy import DistributedImplicit, DistributedLocalized, hierarchy_on
+    from peri_cg.coarsening.distributed_hierarchy import hierarchy_on
 
-    method = context.method  # the scene's, its options checked (plan.route: localized or implicit)
-    if context.plan.levels > 0 and method.name == "localized":
-        method = DistributedLocalized(context.disc, method.radius, method.group, tolerance=method.tolerance)
-    elif context.plan.levels > 0:
-        method = DistributedImplicit(context.disc, method.tolerance, method.radius)
+    method = context.method  # the scene's, its options checked; plan.route: its entry is distributed
     floating = context.scene.section("coarsening").get("floating", "keep")
     context.hierarchy = hierarchy_on(context.disc, context.K0, context.pieces, context.comm, context.plan.levels,
                                      context.keep, method, floating, build=[], mass=masses)

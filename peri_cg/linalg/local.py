@@ -1,0 +1,219 @@
+"""The one-process backend of the level-operator interface (linalg/operator_base.py): scipy CSR
+(`SparseOperator`: level 0 and sparse coarse levels) and numpy (`DenseOperator`: exact levels)."""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from peri_cg.linalg import petsc as pp
+from peri_cg.linalg.operator_base import LevelOperator
+
+
+class SparseOperator(LevelOperator):
+    """scipy CSR storage (level 0, and sparse coarse levels)."""
+
+    kind = "sparse"
+
+    def __init__(self, K):
+        self.array = sp.csr_matrix(K)
+
+    def block(self, rows, cols) -> SparseOperator:
+        return SparseOperator(self.array[rows][:, cols])
+
+    def to_dense(self) -> np.ndarray:
+        return self.array.toarray()
+
+    def diagonal(self) -> np.ndarray:
+        return np.asarray(self.array.diagonal())
+
+    def __matmul__(self, x):
+        return self.array @ x
+
+    def extended_product(self, x) -> np.ndarray:
+        # By blocks of about 2M stored entries: a widened copy of the whole of a large K would
+        # cost 16 bytes per entry on top of it.
+        K, x = self.array, np.asarray(x, dtype=np.longdouble)
+        out = np.empty((K.shape[0],) + x.shape[1:], dtype=np.longdouble)
+        edges = np.unique(np.r_[0, np.searchsorted(K.indptr, np.arange(1 << 21, K.nnz, 1 << 21)), K.shape[0]])
+        for first, stop in zip(edges[:-1], edges[1:]):
+            out[first:stop] = K[first:stop].astype(np.longdouble) @ x
+        return out
+
+    def scaled(self, d: np.ndarray) -> SparseOperator:
+        return SparseOperator(sp.diags(d) @ self.array @ sp.diags(d))
+
+    @property
+    def nonzeros(self) -> int:
+        return int(self.array.nnz)
+
+    @property
+    def memory_bytes(self) -> int:
+        K = self.array
+        return int(K.data.nbytes + K.indices.nbytes + K.indptr.nbytes)
+
+    def symmetry_error(self) -> float:
+        return float(sp.linalg.norm(self.array - self.array.T) / sp.linalg.norm(self.array))
+
+    def node_graph(self, dof: int) -> sp.coo_matrix:
+        coo = self.array.tocoo()
+        keep = coo.data != 0
+        n = self.n // dof
+        return sp.coo_matrix((np.ones(int(keep.sum())), (coo.row[keep] // dof, coo.col[keep] // dof)), shape=(n, n))
+
+    def row_block(self, rows) -> SparseOperator:
+        return SparseOperator(self.array[np.asarray(rows)])
+
+    def dense_rows(self, rows) -> np.ndarray:
+        return self.array[np.asarray(rows)].toarray()
+
+    def transpose_apply(self, x) -> np.ndarray:
+        return self.array.T @ np.asarray(x, dtype=float)
+
+    def matmult(self, B: LevelOperator) -> SparseOperator:
+        return SparseOperator(self.array @ B.array)
+
+    def transpose_matmult(self, B: LevelOperator) -> SparseOperator:
+        return SparseOperator(self.array.T @ B.array)
+
+    def add(self, B: LevelOperator, alpha: float = 1.0) -> SparseOperator:
+        return SparseOperator(self.array + alpha * B.array)
+
+    def diagonal_scale(self, left: np.ndarray) -> SparseOperator:
+        return SparseOperator(sp.diags(np.asarray(left, dtype=float)) @ self.array)
+
+    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None) -> LevelOperator:
+        if not isinstance(P, SparseOperator):
+            return dense_galerkin(self, P)
+        KP = self.array @ P.array if KP is None else KP.array
+        G = sp.csr_matrix(P.array.T @ KP)
+        return SparseOperator(0.5 * (G + G.T))
+
+    def scaled_abs_row_sums(self, scale: np.ndarray) -> np.ndarray:
+        return scale * (abs(self.array) @ scale)
+
+    def norm_upper(self, rows: np.ndarray | None = None) -> float:
+        from peri_cg.linalg.bounds import norm_upper
+
+        return norm_upper(self.array if rows is None else self.array[np.asarray(rows)])
+
+    def certified_lambda_min(self) -> float:
+        from peri_cg.linalg.bounds import certified_lambda_min
+
+        return certified_lambda_min(self.array)
+
+    def largest_eigenvalue(self) -> float:
+        from peri_cg.linalg.bounds import largest_eigenvalue
+
+        return largest_eigenvalue(self.array)
+
+    def factor(self, prefix: str = "refine_", comm=None):
+        from peri_cg.linalg.factor import MumpsFactor
+
+        return MumpsFactor(self.array, prefix, comm)
+
+    def schur(self, keep: np.ndarray, prefix: str = "schur_") -> DenseOperator:
+        from peri_cg.linalg.mumps import mumps_schur
+
+        return DenseOperator(mumps_schur(self.array, keep, prefix))
+
+    def factor_solver(self, comm) -> str:
+        return "mumps"
+
+    def to_petsc(self, comm, block_size: int = 1, prefix: str | None = None):
+        first, stop = pp.node_range(self.n // block_size, comm)
+        A = pp.matrix_from_rows(self.array[first * block_size:stop * block_size], self.n, block_size, comm)
+        if prefix:
+            A.setOptionsPrefix(prefix)
+        return A
+
+
+class DenseOperator(LevelOperator):
+    """Dense ndarray storage (exact coarse levels)."""
+
+    kind = "dense"
+
+    def __init__(self, K):
+        self.array = np.asarray(K)
+
+    def block(self, rows, cols) -> DenseOperator:
+        return DenseOperator(self.array[np.ix_(rows, cols)])
+
+    def to_dense(self) -> np.ndarray:
+        return self.array
+
+    def diagonal(self) -> np.ndarray:
+        return np.diag(self.array).copy()
+
+    def __matmul__(self, x):
+        return self.array @ x
+
+    def extended_product(self, x) -> np.ndarray:
+        # By blocks of rows: the widened copy of the whole matrix would take twice its memory.
+        x = np.asarray(x, dtype=np.longdouble)
+        out = np.empty((self.n,) + x.shape[1:], dtype=np.longdouble)
+        step = max(1, (1 << 21) // max(self.shape[1], 1))
+        for first in range(0, self.n, step):
+            out[first:first + step] = self.array[first:first + step].astype(np.longdouble) @ x
+        return out
+
+    def scaled(self, d: np.ndarray) -> DenseOperator:
+        return DenseOperator(self.array * np.outer(d, d))
+
+    @property
+    def nonzeros(self) -> int:
+        return int(np.count_nonzero(self.array))
+
+    @property
+    def memory_bytes(self) -> int:
+        return int(self.array.nbytes)
+
+    def symmetry_error(self) -> float:
+        return float(np.linalg.norm(self.array - self.array.T) / np.linalg.norm(self.array))
+
+    def node_graph(self, dof: int) -> sp.coo_matrix:
+        rows, cols = np.nonzero(self.array)
+        n = self.n // dof
+        return sp.coo_matrix((np.ones(len(rows)), (rows // dof, cols // dof)), shape=(n, n))
+
+    def row_block(self, rows) -> DenseOperator:
+        return DenseOperator(self.array[np.asarray(rows)])
+
+    def dense_rows(self, rows) -> np.ndarray:
+        return self.array[np.asarray(rows)]
+
+    def transpose_apply(self, x) -> np.ndarray:
+        return self.array.T @ np.asarray(x, dtype=float)
+
+    def scaled_abs_row_sums(self, scale: np.ndarray) -> np.ndarray:
+        return scale * (np.abs(self.array) @ scale)
+
+    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None) -> DenseOperator:
+        return dense_galerkin(self, P)
+
+    def factor(self, prefix: str = "refine_", comm=None):
+        from peri_cg.linalg.factor import CholeskyFactor
+
+        return CholeskyFactor(self.array)
+
+    def schur(self, keep: np.ndarray, prefix: str = "schur_") -> DenseOperator:
+        from peri_cg.linalg.dense import dense_schur
+
+        return DenseOperator(dense_schur(self.array, keep))
+
+    def factor_solver(self, comm) -> str:
+        return "petsc" if comm.getSize() == 1 else "scalapack"
+
+    def to_petsc(self, comm, block_size: int = 1, prefix: str | None = None):
+        """SEQDENSE on one rank (LAPACK), ScaLAPACK on several: dense products stay BLAS calls."""
+        first, stop = pp.node_range(self.n // block_size, comm)
+        A = pp.dense_matrix(self.array[first * block_size:stop * block_size], self.n, comm)
+        if prefix:
+            A.setOptionsPrefix(prefix)
+        return A
+
+
+def dense_galerkin(K: LevelOperator, P: LevelOperator) -> DenseOperator:
+    """Symmetric P^T K P as a dense operator, for a dense P or K (any K known by its products)."""
+    S = P.to_dense()
+    G = S.T @ (K @ S)
+    return DenseOperator(0.5 * (G + G.T))
