@@ -17,7 +17,7 @@ demo: setup
 
 # Per-operator summary of the default body (nodes, bonds, nonzeros, symmetry, rigid-body residual).
 summary: setup
-	$(PY) scripts/operator_summary.py
+	$(PY) benchmarks/operator_summary.py
 
 test: setup test-serial test-mpi
 
@@ -29,8 +29,8 @@ test-mpi:
 	$(MPIEXEC) $(PY) -m pytest -q --color=no -p no:cacheprovider -m mpi tests
 
 bench: setup
-	$(PY) scripts/bench_assembly.py
-	$(PY) scripts/bench_coarsen.py
+	$(PY) benchmarks/bench_assembly.py
+	$(PY) benchmarks/bench_coarsen.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

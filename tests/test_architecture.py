@@ -60,7 +60,7 @@ def imports(path: pathlib.Path, module: str) -> set[str]:
                 base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
             submodules = {f"{base}.{alias.name}" for alias in node.names} & KNOWN
             found |= submodules or {base}  # `from package import module` depends on the module alone
-    return {name for name in found if name.startswith("peri_cg") or name.startswith("scripts")}
+    return {name for name in found if name.startswith(("peri_cg", "scripts", "benchmarks"))}
 
 
 KNOWN.update(name for name, _ in modules())
@@ -71,7 +71,7 @@ def test_layers_import_only_downwards():
     for module, path in modules():
         here = layer(module)
         for target in imports(path, module):
-            assert not target.startswith("scripts"), f"{module} imports {target}"
+            assert not target.startswith(("scripts", "benchmarks")), f"{module} imports {target}"
             there = layer(target)
             if there != here and there not in ALLOWED[here]:
                 wrong.append(f"{module} ({here}) imports {target} ({there})")

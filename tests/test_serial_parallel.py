@@ -1,12 +1,12 @@
 """Serial = parallel on shipped scenes (issue 12, item 3): the CLI run serially and under mpiexec
 gives report.json files that agree to 1e-12 (`peri_cg.studies.agreement.compare`, the comparison of
-scripts/serial_parallel.py).
+benchmarks/serial_parallel.py).
 
 Each run is a fresh process (``python -m peri_cg run``), so this test is not marked ``mpi``: it runs
 in the serial suite and launches mpiexec itself (under ``mpiexec -n 2 pytest -m mpi`` it is
 deselected). The scenes are the cheapest: bar_1d, plate_hole_2d and heat_crack_2d on 2 ranks, and
 heat_crack_2d also on 3 (oversubscribed), and a coarser plate_distributed_2d on 2 and 3 (the
-distributed route against the serial replicated one); scripts/serial_parallel.py runs every shipped scene. bar_1d's
+distributed route against the serial replicated one); benchmarks/serial_parallel.py runs every shipped scene. bar_1d's
 level-0 reaction agreed only to 1.2e-12 before the reactions and refinement residuals were formed in
 extended precision (solvers/problem.py), 8e-16 since. About 50 s on 2 cores.
 """

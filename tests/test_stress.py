@@ -1,4 +1,4 @@
-"""A fast subset of scripts/stress_suite.py: extreme cases must be right, or warned, or refused clearly.
+"""A fast subset of benchmarks/stress_suite.py: extreme cases must be right, or warned, or refused clearly.
 
 Each test runs one case of the suite (a 32 x 16 plate, 3 levels) through `peri_cg.studies.stress.run_case`:
 coarsen, solve on every level, compare with level 0, SLEPc spectra + stability.check of every

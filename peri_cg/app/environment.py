@@ -108,3 +108,17 @@ def blas_kernel() -> str:
     """One line naming the BLAS libraries and kernels this process runs (for benchmark headers)."""
     return "; ".join(f"{b['api']} {b['architecture'] or ''} ({os.path.basename(b['library'] or '')})".replace(" ()", "")
                      for b in _blas()) or "unknown"
+
+
+def machine() -> str:
+    """One line naming the processor, the cores this process may run on and the system (for benchmark headers)."""
+    import platform
+
+    cpu = "unknown processor"
+    try:
+        with open("/proc/cpuinfo") as info:  # Linux
+            cpu = next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{cpu}, {cores} cores, {platform.system()} {platform.release()}"

@@ -1,7 +1,7 @@
 """Error against run time of every coarsening method and knob, on the seed's bar and a 3D LPS block.
 
-    .venv/bin/python scripts/error_vs_runtime.py                     (writes docs/performance.md's section)
-    .venv/bin/python scripts/error_vs_runtime.py --cases bar --no-doc
+    .venv/bin/python benchmarks/error_vs_runtime.py                     (writes docs/performance.md's section)
+    .venv/bin/python benchmarks/error_vs_runtime.py --cases bar --no-doc
 
 For each case: level 0 solved once (the reference), then the exact method (where its dense levels
 fit in memory), the localized method at radii 1..8 and at tolerances 1e-2..1e-10, each level
@@ -39,6 +39,8 @@ from peri_cg.app.plot import error_vs_runtime as plot  # noqa: E402
 from peri_cg.model.assembly import stiffness_parts  # noqa: E402
 from peri_cg.solvers.problem import Displacement, Problem  # noqa: E402
 from peri_cg.studies import error_runtime  # noqa: E402
+
+from _docs import write_section  # noqa: E402  (benchmarks/_docs.py)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, "docs", "performance.md")
@@ -100,27 +102,14 @@ def main() -> int:
             print(f"\n{title}\n{text}\n")
             plot(rows, os.path.join(args.out, f"{name}.png"), title=name)
             if not args.no_doc:
-                command = (f".venv/bin/python scripts/error_vs_runtime.py --cases {name} --radii '{args.radii}' "
+                command = (f".venv/bin/python benchmarks/error_vs_runtime.py --cases {name} --radii '{args.radii}' "
                            f"--tolerances '{args.tolerances}' --implicit '{args.implicit}'")
-                write_section(name, f"{title}\n\nMeasured with `{command}` ({comm.getSize()} rank(s), BLAS "
-                                    f"kernel: {blas_kernel()}).\n\n{text}\n")
+                write_section(DOC, f"error-vs-runtime:{name}", f"{title}\n\nMeasured with `{command}` "
+                              f"({comm.getSize()} rank(s), BLAS kernel: {blas_kernel()}).\n\n{text}\n")
     if rank0:
         print(f"force bound missed on {len(misses)} row(s)" + "".join(f"\n  {error_runtime.format_row(r)}"
                                                                    for r in misses))
     return 1 if misses else 0
-
-
-def write_section(name: str, body: str):
-    begin, end = f"<!-- error-vs-runtime:{name}:begin -->", f"<!-- error-vs-runtime:{name}:end -->"
-    text = open(DOC).read() if os.path.exists(DOC) else ""
-    block = f"{begin}\n{body}\n{end}"
-    if begin in text:
-        text = text[:text.index(begin)] + block + text[text.index(end) + len(end):]
-    else:
-        text = text.rstrip() + "\n\n" + block + "\n"
-    with open(DOC + ".part", "w") as f:
-        f.write(text)
-    os.replace(DOC + ".part", DOC)
 
 
 if __name__ == "__main__":

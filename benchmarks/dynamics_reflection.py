@@ -1,6 +1,6 @@
 """Reflection of a wave packet at the level-0 / coarse interface, against wavenumber, for each coarse model (1D).
 
-    .venv/bin/python scripts/dynamics_reflection.py [--out DIR] [--no-write] [PETSc options]
+    .venv/bin/python benchmarks/dynamics_reflection.py [--out DIR] [--no-write] [PETSc options]
 
 A 1D chain (spacing h = 1, 600 nodes, the nonlocal scalar operator of peri_cg.Diffusion with delta = 3h
 used as a wave operator, unit density): the left half keeps every node (level 0), the right half every
@@ -38,9 +38,10 @@ from peri_cg.dynamics.integrators import CentralDifference  # noqa: E402
 from peri_cg.dynamics.loads import Initial, no_load  # noqa: E402
 from peri_cg.dynamics.systems import LinearSystem  # noqa: E402
 
+from _docs import write_section  # noqa: E402  (benchmarks/_docs.py)
+
 DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "dynamics.md"
-BEGIN, END = "<!-- dynamics-reflection:begin -->", "<!-- dynamics-reflection:end -->"
-COMMAND = ".venv/bin/python scripts/dynamics_reflection.py"
+COMMAND = ".venv/bin/python benchmarks/dynamics_reflection.py"
 N, INTERFACE, X0, WIDTH, HORIZON = 600, 300, 150.0, 12.0, 3.0
 WAVENUMBERS = (0.1, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.2, 1.4)
 
@@ -142,13 +143,7 @@ def main():
     text = "\n".join(lines)
     print(text)
     if not args.no_write:
-        doc = DOC.read_text()
-        if BEGIN in doc:
-            head, rest = doc.split(BEGIN, 1)
-            doc = head + BEGIN + "\n" + text + "\n" + END + rest.split(END, 1)[1]
-        else:
-            doc += f"\n## 9. Reflection at the level-0 / coarse interface (1D)\n\n{BEGIN}\n{text}\n{END}\n"
-        DOC.write_text(doc)
+        write_section(DOC, "dynamics-reflection", text)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@
 Run it with either of
 
     make demo                                        # sets everything up first, then runs this
-    mpiexec -n 2 .venv/bin/python scripts/operator_summary.py    # distributed: each rank assembles its own rows
+    mpiexec -n 2 .venv/bin/python benchmarks/operator_summary.py    # distributed: each rank assembles its own rows
 
 (as root, Open MPI also wants OMPI_ALLOW_RUN_AS_ROOT=1 OMPI_ALLOW_RUN_AS_ROOT_CONFIRM=1, which
 the Makefile exports). PETSc options work as usual, e.g. ``-log_view`` breaks the cost down by

@@ -2,7 +2,7 @@
 
 Reproduce (from the repository root, one process, no MPI; about 5 minutes on 2 shared cores):
 
-    .venv/bin/python scripts/bench_coarsen.py
+    .venv/bin/python benchmarks/bench_coarsen.py
 
 Options: ``--sizes 50 71 100 142`` (nodes per side of the square grids; 200 gives 80,000 DOFs),
 ``--repeat 3``, ``--levels 3``, ``--scipy-budget 60`` (seconds), ``--quick`` (two small sizes).
@@ -60,45 +60,30 @@ petsc4py.init([sys.argv[0]] + petsc_args)
 from petsc4py import PETSc  # noqa: E402
 
 import numpy as np  # noqa: E402
-import scipy  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
 import scipy.sparse.linalg as spla  # noqa: E402
-import threadpoolctl  # noqa: E402
 
 import peri_cg as pc  # noqa: E402
 from peri_cg import coarsening as cg  # noqa: E402
+from peri_cg.app.environment import environment, format_environment, machine  # noqa: E402
 from peri_cg.linalg import mumps  # noqa: E402
-
-SYSTEM_BLAS = "/lib/x86_64-linux-gnu/libblas.so.3"
-SYSTEM_LAPACK = "/lib/x86_64-linux-gnu/liblapack.so.3"
 
 
 def blas_report() -> list[str]:
-    """Which BLAS numpy/scipy and PETSc/MUMPS use; a loud warning for the netlib reference BLAS."""
-    lines = []
-    for lib in threadpoolctl.threadpool_info():
-        lines.append(f"threadpoolctl: {lib.get('internal_api')} {lib.get('version')} "
-                     f"({lib.get('threading_layer', '-')}, {lib.get('num_threads')} threads, "
-                     f"{lib.get('architecture', '-')}) {lib.get('filepath')}")
-    for link in (SYSTEM_BLAS, SYSTEM_LAPACK):
-        target = os.path.realpath(link) if os.path.exists(link) else "(missing)"
-        lines.append(f"readlink -f {link} -> {target}")
-        if "openblas" not in target.lower():
-            lines.append("!" * 78)
-            lines.append(f"!!! WARNING: {link} is NOT OpenBLAS ({target}). PETSc and MUMPS use this")
-            lines.append("!!! library: with the netlib reference BLAS every factorization below is many")
-            lines.append("!!! times slower. Select OpenBLAS: update-alternatives --config libblas.so.3-x86_64-linux-gnu")
-            lines.append("!" * 78)
-    mapped = set()
-    with open("/proc/self/maps") as maps:
-        for line in maps:
-            path = line.split()[-1]
-            name = os.path.basename(path)
-            if ("blas" in name or "lapack" in name or "mumps" in name) and ".so" in name:
-                mapped.add(path)
-    lines.append("mapped in this process: " + ", ".join(sorted(mapped)))
-    env = {k: v for k, v in os.environ.items() if k.startswith(("OPENBLAS", "OMP_", "MKL_"))}
-    lines.append(f"thread environment: {env or 'none set'}")
+    """What this process runs on (peri_cg.app.environment: versions, MPI, PETSc and every BLAS, the
+    system libblas.so.3 of PETSc and MUMPS included), the thread variables, and a loud warning if a
+    BLAS is the netlib reference implementation."""
+    env = environment()
+    lines = format_environment(env)
+    threads = {k: v for k, v in os.environ.items() if k.startswith(("OPENBLAS", "OMP_", "MKL_"))}
+    lines.append(f"thread environment: {threads or 'none set'}")
+    for entry in env["blas"]:
+        if "reference" in entry["api"]:
+            lines += ["!" * 78,
+                      f"!!! WARNING: {entry['library']} is the netlib reference BLAS. PETSc and MUMPS use",
+                      "!!! it: every factorization below is many times slower. Select OpenBLAS:",
+                      "!!! update-alternatives --config libblas.so.3-x86_64-linux-gnu",
+                      "!" * 78]
     return lines
 
 
@@ -172,9 +157,7 @@ def main() -> int:
     repeat = 2 if args.quick else args.repeat
     t_start = time.perf_counter()
     print(f"peri_cg coarsening benchmark  {time.strftime('%Y-%m-%d %H:%M:%S')}  host {platform.node()}, "
-          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.2f}")
-    print(f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
-          f"PETSc {'.'.join(map(str, PETSc.Sys.getVersion()))}, petsc4py {petsc4py.__version__}")
+          f"{machine()}, load average {os.getloadavg()[0]:.2f}")
     for line in blas_report():
         print(line)
     print(f"sizes {sizes} (nodes per side), repeat {repeat} (best kept), levels {args.levels}, "

@@ -1,10 +1,10 @@
 """The pieces and the node selection of the distributed route, on 1 and 2 ranks: own memory per rank.
 
-    .venv/bin/python scripts/selection_memory.py [--sizes 128 256 320] [--write docs/scaling.md]
-    (one worker: [mpiexec -n R] .venv/bin/python scripts/selection_memory.py --worker N OUT.json)
+    .venv/bin/python benchmarks/selection_memory.py [--sizes 128 256 320] [--write docs/scaling.md]
+    (one worker: [mpiexec -n R] .venv/bin/python benchmarks/selection_memory.py --worker N OUT.json)
 
 Issue 12, item 2: "Node selection, volumes and masses are distributed too". On the bond-based
-plate of scripts/distributed_scaling.py (2n x n nodes, horizon 3.015 h, clamped ends kept, levels
+plate of benchmarks/distributed_scaling.py (2n x n nodes, horizon 3.015 h, clamped ends kept, levels
 1-2), each worker meters (peri_cg/studies/footprint.py) the local model at the stencil's reach,
 then
 
@@ -25,9 +25,9 @@ import sys
 import tempfile
 import time
 
-from scaling import run_worker, write_between  # noqa: E402  (scripts/scaling.py)
+from _docs import write_section  # benchmarks/_docs.py
+from scaling import run_worker  # benchmarks/scaling.py
 
-BEGIN, END = "<!-- selection_memory:begin -->", "<!-- selection_memory:end -->"
 STAGES = ["pieces", "serial rule", "distributed"]
 
 
@@ -95,11 +95,11 @@ def main():
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         results = [run(n, ranks, folder) for n in args.sizes for ranks in args.ranks]
-    text = (f"Command: `.venv/bin/python scripts/selection_memory.py --sizes {' '.join(map(str, args.sizes))}`; "
+    text = (f"Command: `.venv/bin/python benchmarks/selection_memory.py --sizes {' '.join(map(str, args.sizes))}`; "
             f"{time.strftime('%Y-%m-%d')}; own MB per rank (the largest rank) and bytes per DOF.\n\n" + table(results))
     print(text)
     if args.write:
-        write_between(args.write, BEGIN, END, text)
+        write_section(args.write, "selection_memory", text)
 
 
 if __name__ == "__main__":

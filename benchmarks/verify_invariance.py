@@ -1,7 +1,7 @@
 """Force invariance across levels on the composite bar with a crack (the seed's claim).
 
-    .venv/bin/python scripts/verify_invariance.py [--spacing 0.025] [--levels 3]
-    mpiexec -n 2 .venv/bin/python scripts/verify_invariance.py
+    .venv/bin/python benchmarks/verify_invariance.py [--spacing 0.025] [--levels 3]
+    mpiexec -n 2 .venv/bin/python benchmarks/verify_invariance.py
 
 Solves the bar pulled by a prescribed displacement and, separately, by a total force, on every
 level, and compares each level with level 0: displacements at every node a level shares with

@@ -1,7 +1,7 @@
 """Scale, memory and reuse of the localized method (issue 10, section 5), side by side with level 0.
 
-    .venv/bin/python scripts/bench_localized.py                       (writes docs/performance.md's section)
-    .venv/bin/python scripts/bench_localized.py --sizes 64,128 --no-doc
+    .venv/bin/python benchmarks/bench_localized.py                       (writes docs/performance.md's section)
+    .venv/bin/python benchmarks/bench_localized.py --sizes 64,128 --no-doc
 
 A 2D bond-based plate (delta = 3h, clamped on the left), 3 levels, `method = "localized"` at
 `--tolerance` (default 1e-6), for each size:
@@ -41,9 +41,10 @@ from peri_cg.app.environment import blas_kernel  # noqa: E402
 from peri_cg.coarsening import coarsen  # noqa: E402
 from peri_cg.model.assembly import stiffness_parts  # noqa: E402
 
+from _docs import write_section  # noqa: E402  (benchmarks/_docs.py)
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, "docs", "performance.md")
-BEGIN, END = "<!-- bench-localized:begin -->", "<!-- bench-localized:end -->"
 CASES = 20
 
 
@@ -138,15 +139,9 @@ def main() -> int:
     text = table(rows)
     print(text)
     if not args.no_doc:
-        body = (f"Measured with `.venv/bin/python scripts/bench_localized.py --sizes {args.sizes} --tolerance "
+        body = (f"Measured with `.venv/bin/python benchmarks/bench_localized.py --sizes {args.sizes} --tolerance "
                 f"{args.tolerance:g}` (BLAS kernel: {blas_kernel()}).\n\n{text}\n")
-        doc = open(DOC).read()
-        block = f"{BEGIN}\n{body}\n{END}"
-        doc = (doc[:doc.index(BEGIN)] + block + doc[doc.index(END) + len(END):]) if BEGIN in doc else (
-            doc.rstrip() + "\n\n## Localized coarsening: scale, memory and reuse\n\n" + block + "\n")
-        with open(DOC + ".part", "w") as f:
-            f.write(doc)
-        os.replace(DOC + ".part", DOC)
+        write_section(DOC, "bench-localized", body)
     return 0
 
 

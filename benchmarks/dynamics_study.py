@@ -1,6 +1,6 @@
 """Time-nonlocal coarse dynamics (issue 11): error against run time of the exact and approximate models.
 
-    .venv/bin/python scripts/dynamics_study.py [--no-write] [PETSc options]
+    .venv/bin/python benchmarks/dynamics_study.py [--no-write] [PETSc options]
 
 1. wave: a 2D scalar lattice (nonlocal Laplacian as a wave operator, unit conductivity and density),
    16 x 16 free nodes inside a 3-layer clamped collar, delta = 3h, coarse = every other node, a Gaussian
@@ -26,22 +26,24 @@ import pathlib  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
-from threadpoolctl import threadpool_info, threadpool_limits  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
 
 import peri_cg as pc  # noqa: E402
 from peri_cg import coarsening as cg  # noqa: E402
 from peri_cg import examples  # noqa: E402
+from peri_cg.app.environment import blas_kernel  # noqa: E402
 from peri_cg.dynamics import approximations as ap  # noqa: E402
 from peri_cg.dynamics import kernels as kr  # noqa: E402
 from peri_cg.dynamics import loads as ld  # noqa: E402
 from peri_cg.dynamics import study  # noqa: E402
-from peri_cg.dynamics.cases import scalar_lattice  # noqa: E402
 from peri_cg.dynamics.integrators import CentralDifference, CrankNicolson  # noqa: E402
 from peri_cg.dynamics.systems import free_system  # noqa: E402
+from peri_cg.examples import scalar_lattice  # noqa: E402
+
+from _docs import write_section  # noqa: E402  (benchmarks/_docs.py)
 
 DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "dynamics.md"
-BEGIN, END = "<!-- dynamics-study:begin -->", "<!-- dynamics-study:end -->"
-COMMAND = ".venv/bin/python scripts/dynamics_study.py"
+COMMAND = ".venv/bin/python benchmarks/dynamics_study.py"
 
 
 def wave_study():
@@ -135,18 +137,12 @@ NAMES = {"lowest": "fixed-interface modes, lowest first", "participation": "fixe
          "load": "load-dependent Ritz vectors"}
 
 
-def blas() -> str:
-    info = [f"{i.get('internal_api')} {i.get('version')} ({i.get('num_threads')} threads, {i.get('filepath')})"
-            for i in threadpool_info() if i.get("user_api") == "blas"]
-    return "; ".join(info) or "unknown"
-
-
 def report(wave, bar, heat, seconds) -> str:
     (w_rows, w), (b_rows, b), (h_rows, h) = wave, bar, heat
     best = study.cheapest(b_rows, 1e-3)
     ref = b_rows[0]
     krylov = [r for r in w_rows if r.method.startswith("block krylov") and r.n_aux <= 128 and r.error_long <= 1e-3]
-    lines = [f"Reproduce: `{COMMAND}` ({seconds:.0f} s). BLAS: {blas()}.", "",
+    lines = [f"Reproduce: `{COMMAND}` ({seconds:.0f} s). BLAS (1 thread): {blas_kernel()}.", "",
              f"### Wave: 2D scalar lattice, {w['n_c']} retained + {w['n_f']} floating DOFs, "
              f"omega_max = {w['omega_max']:.4f}, dt = 0.5/omega_max = {w['dt']:.4f}, {w['steps']} steps to t = 300 "
              f"(short window t <= 50)", "", study.markdown(w_rows), "",
@@ -172,12 +168,6 @@ def report(wave, bar, heat, seconds) -> str:
     return "\n".join(lines)
 
 
-def write(text: str):
-    doc = DOC.read_text()
-    start, stop = doc.index(BEGIN) + len(BEGIN), doc.index(END)
-    DOC.write_text(doc[:start] + "\n" + text + "\n" + doc[stop:])
-
-
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--no-write", action="store_true", help="print only")
@@ -187,7 +177,7 @@ def main(argv=None):
         text = report(wave_study(), bar_study(), heat_study(), time.perf_counter() - t0)
     print(text)
     if not args.no_write:
-        write(text)
+        write_section(DOC, "dynamics-study", text)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Time and peak memory per DOF of every stage, 2D and 3D, 1 and 2 ranks, and fitted constants.
 
-    .venv/bin/python scripts/scaling.py [--quick] [--write docs/scaling.md]
-    (one worker: [mpiexec -n R] .venv/bin/python scripts/scaling.py --worker DIM N OUT.json [-log_view])
+    .venv/bin/python benchmarks/scaling.py [--quick] [--write docs/scaling.md]
+    (one worker: [mpiexec -n R] .venv/bin/python benchmarks/scaling.py --worker DIM N OUT.json [-log_view])
 
 Each (dimension, size, ranks) runs in a fresh worker process, so that every peak is its own: before
 each stage the worker resets the kernel's peak-RSS counter (``echo 5 > /proc/self/clear_refs``)
@@ -38,8 +38,8 @@ import numpy as np
 from peri_cg.studies.cost_model import CLUSTER, FACTORIZATION_LAWS, fit, message_seconds, per_rank
 from peri_cg.studies.footprint import Stages, max_op, status
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-BEGIN, END = "<!-- scaling:begin -->", "<!-- scaling:end -->"
+from _docs import write_section  # benchmarks/_docs.py
+
 STAGES = ["bonds", "K0 serial", "parts", "K0 dist.", "selection", "patches", "PtAP", "factor L0", "factor Lm", "solve MG",
           "spectra"]
 DISTRIBUTED = ["K0 dist.", "PtAP", "factor L0", "solve MG", "spectra"]
@@ -209,17 +209,6 @@ def tables(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def write_between(path: str, begin: str, end: str, text: str):
-    """Replace what lies between the markers `begin` and `end` of the file with `text`, atomically
-    (the doc is never left half-written). Also used by bench_multigrid.py and distributed_scaling.py."""
-    from peri_cg.files.cache import atomic_text
-
-    with open(path) as f:
-        doc = f.read()
-    start, stop = doc.index(begin) + len(begin), doc.index(end)
-    atomic_text(path, doc[:start] + "\n" + text.rstrip("\n") + "\n" + doc[stop:])
-
-
 def main():
     if "--worker" in sys.argv:
         i = sys.argv.index("--worker")
@@ -242,13 +231,13 @@ def main():
             for ranks in (1, 2):
                 results.append(run(dim, n, ranks, args.folder))
                 print(json.dumps({k: v for k, v in results[-1].items() if k != "stages"}), flush=True)
-    text = (f"Command: `.venv/bin/python scripts/scaling.py{' --quick' if args.quick else ''}`; BLAS: {blas_kernel()}; "
+    text = (f"Command: `.venv/bin/python benchmarks/scaling.py{' --quick' if args.quick else ''}`; BLAS: {blas_kernel()}; "
             f"{time.strftime('%Y-%m-%d')}; 2 shared cores.\n\n" + tables(results))
     print(text)
     with open(os.path.join(args.folder, "scaling_results.json"), "w") as f:
         json.dump(results, f)
     if args.write:
-        write_between(args.write, BEGIN, END, text)
+        write_section(args.write, "scaling", text)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Round-off across levels (issue 5, section 4): how the invariance error grows with levels and contrast.
 
-    .venv/bin/python scripts/roundoff_study.py            (under a minute; prints the tables)
-    .venv/bin/python scripts/stress_suite.py              (runs this too and writes docs/stability.md)
+    .venv/bin/python benchmarks/roundoff_study.py            (under a minute; prints the tables)
+    .venv/bin/python benchmarks/stress_suite.py              (runs this too and writes docs/stability.md)
 
 The study (a 40 x 40 plate with a stiff disc or layer at contrast 1e3, 1e6, 1e9, levels 1..5, both
 coarsening routes, the solve with and without scaling and refinement, errors against an exactly

@@ -1,6 +1,6 @@
 """Serial = parallel on every shipped scene (issue 12, item 3).
 
-    .venv/bin/python scripts/serial_parallel.py [--scenes bar_1d plate_hole_2d ...] [--ranks 2]
+    .venv/bin/python benchmarks/serial_parallel.py [--scenes bar_1d plate_hole_2d ...] [--ranks 2]
                                                 [--tolerance 1e-12] [--keep DIR [--reuse]]
 
 Runs each scene of data/scenes/*.toml twice with the CLI, ``python -m peri_cg run SCENE --out DIR``
@@ -112,7 +112,7 @@ def reduced_scene(data: dict, f: float) -> dict:
     for boundary in data.get("boundary", []):
         if "displacement" in boundary:
             boundary["displacement"] = _scale_points(boundary["displacement"], f)
-    data.get("scene", {})["description"] = f"reduced copy (geometry x {f}) for scripts/serial_parallel.py"
+    data.get("scene", {})["description"] = f"reduced copy (geometry x {f}) for benchmarks/serial_parallel.py"
     return data
 
 

@@ -2,11 +2,11 @@
 
 Reproduce (from the repository root, one process, no MPI; about 3 minutes):
 
-    .venv/bin/python scripts/bench_assembly.py
+    .venv/bin/python benchmarks/bench_assembly.py
 
 Options: ``--quick`` (small sizes only, a few seconds; nothing is written), ``--no-write``
-(print only). Without them the table also replaces the section "Assembly" of
-docs/performance.md (other sections are kept).
+(print only). Without them the tables also replace the section "Assembly" of
+docs/performance.md (between its bench-assembly markers; the rest of the doc is kept).
 
 For 2D grids (delta = 3.015 h, 28 neighbours inside) and 3D grids (delta = 3.015 h, 122
 neighbours; and 2.015 h, 32 neighbours, to show how LPS slows down with the family size) of
@@ -27,9 +27,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import os
-import platform
-import re
 import sys
 import time
 from pathlib import Path
@@ -40,13 +37,14 @@ petsc4py.init(sys.argv)
 from petsc4py import PETSc  # noqa: E402
 
 import numpy as np  # noqa: E402
-import scipy  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
-import threadpoolctl  # noqa: E402
 
 import peri_cg as pc  # noqa: E402
 from peri_cg.model import assembly as assemble  # noqa: E402
+from peri_cg.app.environment import blas_kernel, environment, machine  # noqa: E402
 from peri_cg.linalg import petsc  # noqa: E402
+
+from _docs import write_section  # noqa: E402  (benchmarks/_docs.py)
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "performance.md"
@@ -119,27 +117,6 @@ def to_petsc(K, dof):
 
 def rel_diff(A, B):
     return abs(A - B).max() / abs(B).max()
-
-
-def machine():
-    cpu = "unknown"
-    try:
-        for text in open("/proc/cpuinfo"):
-            if text.startswith("model name"):
-                cpu = text.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    nproc = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    blas = []
-    for info in threadpoolctl.threadpool_info():  # after importing numpy, scipy and PETSc
-        kernel = f"kernel {info['architecture']}, " if info.get("architecture") else ""
-        name = " ".join(str(x) for x in (info.get("internal_api"), info.get("version")) if x)
-        blas.append(f"{name} ({info.get('user_api')}, {kernel}"
-                    f"{info.get('num_threads')} threads, {info.get('filepath')})")
-    return {"nproc": nproc, "cpu": cpu, "blas": blas, "python": platform.python_version(),
-            "numpy": np.__version__, "scipy": scipy.__version__,
-            "petsc": ".".join(map(str, PETSc.Sys.getVersion()))}
 
 
 def run(cases):
@@ -243,17 +220,14 @@ def work(results):
     return ", ".join(parts)
 
 
-def section(results, info, seconds):
+def section(results, env, seconds):
     today = datetime.date.today().isoformat()
     lines = [
-        "## Assembly",
+        f"Command: `.venv/bin/python benchmarks/bench_assembly.py` (run on {today}, {seconds:.0f} s in all).",
         "",
-        f"Command: `.venv/bin/python scripts/bench_assembly.py` (run on {today}, {seconds:.0f} s in all).",
-        "",
-        f"Machine: {info['nproc']} cores (nproc), {info['cpu']}; Python {info['python']}, numpy {info['numpy']}, "
-        f"scipy {info['scipy']}, PETSc {info['petsc']}. BLAS in use (threadpoolctl): " + "; ".join(info["blas"])
-        + ". The assembly itself is single-threaded scipy/numpy (no BLAS call); the machine is shared, "
-        "so absolute times are noisy: compare the ratios.",
+        f"Machine: {machine()}; Python {env['python']}, numpy {env['numpy']}, scipy {env['scipy']}, "
+        f"PETSc {env['PETSc']}. BLAS: {blas_kernel()}. The assembly itself is single-threaded scipy/numpy "
+        "(no BLAS call); the machine is shared, so absolute times are noisy: compare the ratios.",
         "",
         "Grids of unit extent, horizon delta = 3.015 h (2D: 28 neighbours in the interior, 3D: 122) and, "
         "to show the effect of the family size, 3D with delta = 2.015 h (32 neighbours). "
@@ -286,37 +260,26 @@ def section(results, info, seconds):
     return "\n".join(lines)
 
 
-def write(text):
-    DOC.parent.mkdir(exist_ok=True)
-    old = DOC.read_text() if DOC.exists() else "# Performance\n\n"
-    pattern = re.compile(r"^## Assembly\n.*?(?=^## |\Z)", re.S | re.M)
-    if pattern.search(old):
-        new = pattern.sub(lambda _: text + "\n", old, count=1)
-    else:
-        new = old.rstrip("\n") + "\n\n" + text + "\n"
-    DOC.write_text(new.rstrip("\n") + "\n")
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="small sizes only; do not write the doc")
     parser.add_argument("--no-write", action="store_true", help="print only")
     args = parser.parse_args()
-    info = machine()
-    print(f"nproc {info['nproc']}, {info['cpu']}")
-    print("BLAS:", "; ".join(info["blas"]))
+    env = environment()  # after importing numpy, scipy and PETSc
+    print(f"machine: {machine()}")
+    print(f"BLAS: {blas_kernel()}")
     print(HEADER)
     print(RULE)
     start = time.perf_counter()
     results = run(QUICK if args.quick else CASES)
     seconds = time.perf_counter() - start
-    text = section(results, info, seconds)
+    text = section(results, env, seconds)
     print()
     print("\n".join(targets(results)))
     print()
     print("\n".join(cpu_lines(results)))
     if not (args.quick or args.no_write):
-        write(text)
+        write_section(DOC, "bench-assembly", text)
         print(f"\nwrote the section 'Assembly' of {DOC.relative_to(ROOT)}")
 
 

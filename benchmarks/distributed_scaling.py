@@ -1,7 +1,7 @@
 """The distributed hierarchy on 1 and 2 ranks: time and peak memory per rank of every stage.
 
-    .venv/bin/python scripts/distributed_scaling.py [--sizes 64 128 192] [--ranks 1 2] [--write docs/scaling.md]
-    (one worker: [mpiexec -n R] .venv/bin/python scripts/distributed_scaling.py --worker N OUT.json [-log_view])
+    .venv/bin/python benchmarks/distributed_scaling.py [--sizes 64 128 192] [--ranks 1 2] [--write docs/scaling.md]
+    (one worker: [mpiexec -n R] .venv/bin/python benchmarks/distributed_scaling.py --worker N OUT.json [-log_view])
 
 Issue 12, items 1-3 and the memory target: "2 ranks: peak memory per rank <= 0.6x the serial
 peak on the largest 2D case that fits". The route is coarsening/distributed.py end to end: no
@@ -23,7 +23,7 @@ and metered per rank (peri_cg/studies/footprint.py):
                   levels are freed
     solve MG smoothed  CG + PCMG over levels 0 and that level
 
-Each (n, ranks) runs in a fresh worker process (one BLAS thread per process, as scripts/scaling.py).
+Each (n, ranks) runs in a fresh worker process (one BLAS thread per process, as benchmarks/scaling.py).
 Between stages the worker gives freed heap memory back to the system (`release_freed_memory`,
 glibc's malloc_trim; the hierarchy's build does so itself), so that each stage's peak is what is
 live plus its own work, not what glibc kept of an earlier stage's; `--no-trim` leaves that out.
@@ -41,11 +41,12 @@ import numpy as np
 
 from peri_cg.studies.cost_model import CLUSTER, fit, message_seconds, per_rank, split_by_ranks
 from peri_cg.studies.footprint import Stages, max_op, status
-from scaling import run_worker, write_between  # noqa: E402  (scripts/scaling.py)
 
-BEGIN, END = "<!-- distributed:begin -->", "<!-- distributed:end -->"
+from _docs import write_section  # benchmarks/_docs.py
+from scaling import run_worker  # benchmarks/scaling.py
+
 # The coarse levels of each dimension (2D: levels 1-2, radius 1, group 1; 3D: level 1, radius 1,
-# group 2, as scripts/scaling.py), and the stages each worker meters.
+# group 2, as benchmarks/scaling.py), and the stages each worker meters.
 LEVELS = {2: ([1, 2], 1, 1), 3: ([1], 1, 2)}
 # The coarse level of the smoothed PCMG (coarsening/smoothed.py, no smoothing step): the two-level
 # cycle of docs/multigrid.md that was fastest in each dimension.
@@ -304,12 +305,12 @@ def main():
                           flush=True)
     first = results[0] if results else {}  # what the workers recorded (a render keeps their BLAS and date)
     flags = (f" --sizes3d {' '.join(map(str, args.sizes3d))}" if args.sizes3d else "") + (" --no-trim" if args.no_trim else "")
-    text = (f"Command: `.venv/bin/python scripts/distributed_scaling.py --sizes {' '.join(map(str, args.sizes))}{flags}`; "
+    text = (f"Command: `.venv/bin/python benchmarks/distributed_scaling.py --sizes {' '.join(map(str, args.sizes))}{flags}`; "
             f"BLAS: {first.get('blas', blas_kernel())}; {first.get('date', time.strftime('%Y-%m-%d'))}; "
             f"2 shared cores.\n\n" + tables(results))
     print(text)
     if args.write:
-        write_between(args.write, BEGIN, END, text)
+        write_section(args.write, "distributed", text)
 
 
 if __name__ == "__main__":

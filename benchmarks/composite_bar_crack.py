@@ -1,7 +1,7 @@
 """The seed's study: a composite bar with a crack, 3 levels of exact coarsening.
 
-    .venv/bin/python scripts/composite_bar_crack.py [--spacing 0.025] [--out out/composite_bar_crack]
-    mpiexec -n 2 .venv/bin/python scripts/composite_bar_crack.py      (same numbers)
+    .venv/bin/python benchmarks/composite_bar_crack.py [--spacing 0.025] [--out out/composite_bar_crack]
+    mpiexec -n 2 .venv/bin/python benchmarks/composite_bar_crack.py      (same numbers)
 
 A 4 x 1 bar (bond-based, plane stress) with a stiff layer (10x) and a crack from the bottom at
 mid-length; left end clamped, right end pulled. The same problem is solved on levels 0-3 (each

@@ -1,7 +1,7 @@
 """The stress suite (issue 5, section 3): extreme cases coarsened, solved on every level, checked.
 
-    .venv/bin/python scripts/stress_suite.py                 (about 4 minutes on 2 cores)
-    .venv/bin/python scripts/stress_suite.py --only contrast,crack --no-doc
+    .venv/bin/python benchmarks/stress_suite.py                 (about 4 minutes on 2 cores)
+    .venv/bin/python benchmarks/stress_suite.py --only contrast,crack --no-doc
 
 Every case is a small body (2D plates of 64 x 32 nodes, a few 1D bars and 3D blocks, one 128 x 64
 plate for six levels) with the left end clamped and the right end pulled; the cases and what is
@@ -14,7 +14,7 @@ without warn_only would raise (what `[outputs] stability = true` does in a scene
 Writes the tables into docs/stability.md (between the stress-suite markers; the prose around them
 is kept) and every number into out/stress_suite/results.json. Unless --no-roundoff or --only is
 given, it also runs the round-off study (peri_cg/studies/roundoff.py, what
-scripts/roundoff_study.py prints) and writes its tables between the roundoff markers. PETSc
+benchmarks/roundoff_study.py prints) and writes its tables between the roundoff markers. PETSc
 options follow the script's own arguments.
 """
 from __future__ import annotations
@@ -24,20 +24,17 @@ import datetime
 import json
 import logging
 import os
-import platform
 import re
 import sys
 import time
 
-import numpy as np
-
 from peri_cg.studies import roundoff
 from peri_cg.studies.stress import TOL, cases, offset_volumes, run_case, sci
 
+from _docs import write_section  # benchmarks/_docs.py
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DOC = os.path.join(ROOT, "docs", "stability.md")
-BEGIN, END = "<!-- stress-suite:begin -->", "<!-- stress-suite:end -->"
-ROUNDOFF_BEGIN, ROUNDOFF_END = "<!-- roundoff:begin -->", "<!-- roundoff:end -->"
 
 
 # --- reporting ----------------------------------------------------------------------------------
@@ -113,42 +110,12 @@ def table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def environment() -> dict:
-    import threadpoolctl
-    from petsc4py import PETSc
-    from slepc4py import SLEPc
+def run_environment() -> dict:
+    """What the results were measured with (peri_cg.app.environment), the machine and the date."""
+    from peri_cg.app.environment import blas_kernel, environment, machine
 
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as info:
-            cpu = next(line.split(":", 1)[1].strip() for line in info if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    blas = [f"{b['internal_api']} {b['version']} ({os.path.basename(b['filepath'])}, {b['num_threads']} threads"
-            + (f", {b['architecture']}" if b.get("architecture") else "") + ")"
-            for b in threadpoolctl.threadpool_info() if b["user_api"] == "blas"]
-    import scipy
-    return {"date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"), "machine": f"{cpu}, {os.cpu_count()} cores, "
-            f"{platform.system()} {platform.release()}", "python": platform.python_version(),
-            "numpy": np.__version__, "scipy": scipy.__version__,
-            "petsc": ".".join(map(str, PETSc.Sys.getVersion())), "slepc": ".".join(map(str, SLEPc.Sys.getVersion())),
-            "blas": blas}
-
-
-def replace_block(text: str, begin: str, end: str, body: str) -> str:
-    block_text = f"{begin}\n{body}\n{end}"
-    if begin in text and end in text:
-        return text[:text.index(begin)] + block_text + text[text.index(end) + len(end):]
-    return text.rstrip() + "\n\n" + block_text + "\n"
-
-
-def write_doc(section_begin: str, section_end: str, body: str, path: str = DOC):
-    text = open(path).read() if os.path.exists(path) else "# Numerical stability\n"
-    text = replace_block(text, section_begin, section_end, body)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as out:
-        out.write(text)
-    os.replace(tmp, path)
+    return {"date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"), "machine": machine(),
+            "blas_kernel": blas_kernel(), **environment()}
 
 
 def suite_block(records: list[dict], env: dict, command: str, seconds: float, volumes: str) -> str:
@@ -158,8 +125,8 @@ def suite_block(records: list[dict], env: dict, command: str, seconds: float, vo
         kinds[r["outcome"].split(":")[0]] = kinds.get(r["outcome"].split(":")[0], 0) + 1
     lines = [f"Command: `{command}` — {env['date']}, {seconds:.0f} s.",
              f"Machine: {env['machine']}; Python {env['python']}, numpy {env['numpy']}, scipy {env['scipy']}, "
-             f"PETSc {env['petsc']}, SLEPc {env['slepc']}.",
-             "BLAS in use (threadpoolctl): " + "; ".join(env["blas"]) + ".", "",
+             f"PETSc {env['PETSc']}, SLEPc {env['SLEPc']}.",
+             f"BLAS: {env['blas_kernel']}.", "",
              f"{len(records)} cases: " + ", ".join(f"{v} {k}" for k, v in sorted(kinds.items()))
              + f"; {n_fail} FAILURE(s) (invariance above {TOL:.0e} without a warning). "
              f"Level volumes of the 64 x 32 plate offset by 1e6 x its length against the same plate at the "
@@ -174,7 +141,7 @@ def main(argv=None) -> int:
                                                    "scale, crack, levels) or case-name substrings")
     parser.add_argument("--no-doc", action="store_true", help="do not write docs/stability.md")
     parser.add_argument("--no-roundoff", action="store_true",
-                        help="skip the round-off study (what scripts/roundoff_study.py prints)")
+                        help="skip the round-off study (what benchmarks/roundoff_study.py prints)")
     parser.add_argument("--json", default=os.path.join(ROOT, "out", "stress_suite", "results.json"))
     args, petsc_args = parser.parse_known_args(argv)
     import petsc4py
@@ -205,17 +172,17 @@ def main(argv=None) -> int:
     for r in unexpected:
         print(f"note: {r['name']}: outcome {r['outcome'][:60]!r}, expected {r['expect']}")
     seconds = time.perf_counter() - t0
-    env = environment()
+    env = run_environment()
     os.makedirs(os.path.dirname(args.json), exist_ok=True)
     roundoff_data = roundoff.run(log=print) if not args.no_roundoff and not args.only else None
     with open(args.json, "w") as out:
         json.dump({"environment": env, "cases": records, "roundoff": roundoff_data}, out, indent=1, default=float)
     total = time.perf_counter() - t0
     if not args.no_doc:
-        command = ".venv/bin/python scripts/stress_suite.py" + (" " + " ".join(argv or sys.argv[1:])).rstrip()
-        write_doc(BEGIN, END, suite_block(records, env, command.strip(), seconds, volumes))
+        command = ".venv/bin/python benchmarks/stress_suite.py" + (" " + " ".join(argv or sys.argv[1:])).rstrip()
+        write_section(DOC, "stress-suite", suite_block(records, env, command.strip(), seconds, volumes))
         if roundoff_data is not None:
-            write_doc(ROUNDOFF_BEGIN, ROUNDOFF_END, roundoff.markdown(roundoff_data))
+            write_section(DOC, "roundoff", roundoff.markdown(roundoff_data))
     print(f"{len(records)} cases in {seconds:.0f} s (total {total:.0f} s); {len(failures)} failure(s); "
           f"results in {args.json}")
     return 1 if failures else 0

@@ -1,7 +1,7 @@
 """Preconditioners of CG for level-0 solves, side by side in one run (ratios, on a shared machine).
 
-    .venv/bin/python scripts/bench_multigrid.py [--quick] [--write docs/multigrid.md]
-    .venv/bin/python scripts/bench_multigrid.py --paired 7 [--write docs/multigrid.md]
+    .venv/bin/python benchmarks/bench_multigrid.py [--quick] [--write docs/multigrid.md]
+    .venv/bin/python benchmarks/bench_multigrid.py --paired 7 [--write docs/multigrid.md]
 
 (a) peri_cg's hierarchy as PCMG (solvers/multigrid.py): localized levels at radius 1 and 2, without
     the error certificate, and smoothed levels (coarsening/smoothed.py, 0 or 1 Jacobi step), with
@@ -46,10 +46,10 @@ from peri_cg.solvers.multigrid import (PreconditionerLocalized, krylov_solve, op
                                        solve_multigrid)
 from peri_cg.solvers.problem import solve  # noqa: E402
 from peri_cg.studies import bodies  # noqa: E402
-from scaling import write_between  # noqa: E402  (scripts/scaling.py)
+
+from _docs import write_section  # noqa: E402  (benchmarks/_docs.py)
 
 COMM = PETSc.COMM_SELF
-BEGIN, END = "<!-- bench_multigrid:begin -->", "<!-- bench_multigrid:end -->"
 
 
 # -- cases ------------------------------------------------------------------------------------------
@@ -228,7 +228,6 @@ def table(info, rows) -> str:
 # the fastest smoothed variant of each case and GAMG in turn (A B A B ...), one pair of warm-up.
 PAIRED = [(bar, 0.0125, [0, 2]), (plate, 128, [0, 2]), (plate, 128, [0, 1]), (block3d, 12, [0, 1]),
           (block3d, 16, [0, 1])]
-PAIRED_BEGIN, PAIRED_END = "<!-- bench_multigrid_paired:begin -->", "<!-- bench_multigrid_paired:end -->"
 
 
 def paired(fn, size, levels, repeats: int) -> str:
@@ -258,7 +257,7 @@ def paired(fn, size, levels, repeats: int) -> str:
 
 
 def paired_tables(repeats: int) -> str:
-    lines = [f"Command: `.venv/bin/python scripts/bench_multigrid.py --paired {repeats}`; BLAS (1 thread): "
+    lines = [f"Command: `.venv/bin/python benchmarks/bench_multigrid.py --paired {repeats}`; BLAS (1 thread): "
              f"{blas_kernel()}; {time.strftime('%Y-%m-%d')}. PCMG smoothed s=0 against GAMG (rigid nns), "
              f"{repeats} pairs in turn after one.", "",
              "| case | PCMG levels | iterations (GAMG) | PCMG total s, median | GAMG total s, median | "
@@ -279,11 +278,11 @@ def main():
         text = paired_tables(args.paired)
         print(text)
         if args.write:
-            write_between(args.write, PAIRED_BEGIN, PAIRED_END, text)
+            write_section(args.write, "bench_multigrid_paired", text)
         return
     cases = [(bar, [0.05, 0.025, 0.0125]), (plate, [32, 64, 128]), (block3d, [8, 12, 16])]
     cases = [(fn, sizes[:1]) if args.quick else (fn, sizes) for fn, sizes in cases]
-    header = [f"Command: `.venv/bin/python scripts/bench_multigrid.py{' --quick' if args.quick else ''}`; "
+    header = [f"Command: `.venv/bin/python benchmarks/bench_multigrid.py{' --quick' if args.quick else ''}`; "
               f"BLAS (1 thread): {blas_kernel()}; PETSc {'.'.join(map(str, PETSc.Sys.getVersion()))}, 1 rank; "
               f"{time.strftime('%Y-%m-%d')}.", ""]
     out = list(header)
@@ -295,7 +294,7 @@ def main():
     text = "\n".join(out)
     print(text)
     if args.write:
-        write_between(args.write, BEGIN, END, text)
+        write_section(args.write, "bench_multigrid", text)
 
 
 if __name__ == "__main__":
