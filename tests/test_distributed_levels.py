@@ -207,21 +207,20 @@ def test_no_rank_holds_all_of_the_level_zero_model(PETSc):
 def test_multigrid_on_the_distributed_hierarchy(PETSc):
     """PCMG with the distributed P's: the interpolations equal the serial ones (constrained), and
     CG takes the same iterations to the same solution as on the serial hierarchy."""
-    from peri_cg.solvers.multigrid import (constrained_interpolation, distributed_constrained_interpolation,
-                                           solve_multigrid, solve_multigrid_distributed)
+    from peri_cg.solvers.multigrid import constrained_interpolation, interpolation, solve_multigrid
 
     disc, problem, keep_all = _pulled_plate()
     body = disc.body
     serial = _serial(disc, keep_all, 2, 2, 1)
     with coarsen_distributed(disc, PETSc.COMM_WORLD, 2, keep_all, radius=2, group=1, certify=False) as dist:
         for fine, coarse in ((0, 1), (1, 2), (0, 2)):
-            P = distributed_constrained_interpolation(dist, problem, fine, coarse, PETSc.COMM_WORLD)
+            P = interpolation(dist, problem, fine, coarse, PETSc.COMM_WORLD)
             try:
                 want = constrained_interpolation(serial, problem, fine, coarse)
                 assert _relative(petsc.gather_matrix(P), want) <= 1e-12
             finally:
                 P.destroy()
-        runs = [(solve_multigrid_distributed(dist, problem, PETSc.COMM_WORLD, levels=levels),
+        runs = [(solve_multigrid(dist, problem, PETSc.COMM_WORLD, levels=levels),
                  solve_multigrid(serial, problem, PETSc.COMM_SELF, levels=levels)) for levels in (None, [0, 2])]
     # [0, 2]: the coarse operator is the hierarchy's K^2, not a Galerkin product: the same operator.
     for (mine, stats), (want, want_stats) in runs:
@@ -262,7 +261,7 @@ def test_multigrid_on_the_distributed_smoothed_hierarchy(PETSc):
     serial smoothed hierarchy, two-level [0, 1] and [0, 2]."""
     from peri_cg.coarsening.distributed_hierarchy import hierarchy_on, level0
     from peri_cg.coarsening.smoothed import Smoothed
-    from peri_cg.solvers.multigrid import solve_multigrid, solve_multigrid_distributed
+    from peri_cg.solvers.multigrid import solve_multigrid
 
     disc, problem, keep_all = _pulled_plate()
     body = disc.body
@@ -271,7 +270,7 @@ def test_multigrid_on_the_distributed_smoothed_hierarchy(PETSc):
     K0, labels = level0(disc, PETSc.COMM_WORLD)
     with hierarchy_on(disc, K0, labels, PETSc.COMM_WORLD, 2, keep_all, Smoothed(1)) as dist:
         for levels in ([0, 1], [0, 2]):
-            mine, stats = solve_multigrid_distributed(dist, problem, PETSc.COMM_WORLD, levels=levels)
+            mine, stats = solve_multigrid(dist, problem, PETSc.COMM_WORLD, levels=levels)
             want, want_stats = solve_multigrid(serial, problem, PETSc.COMM_SELF, levels=levels)
             assert abs(stats["iterations"] - want_stats["iterations"]) <= 1, (stats, want_stats)
             assert stats["relative_residual"] <= 1e-10

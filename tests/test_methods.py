@@ -12,10 +12,15 @@ For each registered method (with each option set in its EXAMPLES) on small bodie
 * masses: the lumped mass conserves the total; the consistent mass S^T M S is symmetric and gives
   a rigid translation the kinetic energy of level 0;
 * cache round trip: a saved and reloaded hierarchy has the same operators and method;
-* serial = 2 ranks (under mpiexec): every level's solve agrees to 1e-12.
+* serial = 2 ranks (under mpiexec): every level's solve agrees to 1e-12;
+* both layouts (under mpiexec): every method whose entry is `distributed` builds on the
+  distributed layout (coarsening/layout.py) the levels it builds on one process, to 1e-12, and
+  they keep the symmetry, rigid-nullspace, Galerkin and invariance checks there.
 
-The last test is the worked example of docs/architecture.md: a new method (a dense numpy Schur
-complement) registered with one dictionary entry gets every check above.
+The last tests are the worked examples of docs/architecture.md: a new method (a dense numpy
+Schur complement) registered with one dictionary entry gets every check above; a new sparse
+method (Galerkin levels of the linear interpolation) registered with one entry runs distributed
+with no other line.
 """
 from __future__ import annotations
 
@@ -24,6 +29,7 @@ import pytest
 
 import peri_cg as pc
 from peri_cg.coarsening import METHODS, Coarsener, LevelBuild, coarsen, methods
+from peri_cg.coarsening.base import SparseTransfer, from_level_0
 from peri_cg.files import cache
 from peri_cg.linalg.operator import DenseOperator
 from peri_cg.model import pieces
@@ -99,7 +105,9 @@ def built(case, variant, PETSc):
 # --- the contract, one function per property (reused by the worked example) ----------------------
 
 def tolerance(level) -> float:
-    return ROUNDOFF + 10.0 * level.stats.get("error_bound", 0.0)
+    """Round-off plus the level's own error bound (none, NaN, for a preconditioner's hierarchy: the
+    checks that use it, symmetry and the Galerkin identity, hold for any P)."""
+    return ROUNDOFF + 10.0 * np.nan_to_num(level.stats.get("error_bound", 0.0), nan=0.0)
 
 
 def check_symmetric_with_rigid_nullspace(hierarchy):
@@ -127,8 +135,8 @@ def check_galerkin_identity(hierarchy):
         assert np.abs(through - direct).max() <= tolerance(coarse) * np.abs(direct).max(), m
 
 
-def check_invariance(hierarchy, problem):
-    solutions = [solve(hierarchy[m], problem, pc_comm_self()) for m in range(len(hierarchy))]
+def check_invariance(hierarchy, problem, comm=None):
+    solutions = [solve(hierarchy[m], problem, comm or pc_comm_self()) for m in range(len(hierarchy))]
     u0, f0 = solutions[0].u, solutions[0].forces["right"]
     for s in solutions[1:]:
         level = hierarchy[s.level]
@@ -234,7 +242,53 @@ def test_serial_equals_distributed_solves(variant, PETSc):
             assert np.abs(serial.u - distributed.u).max() <= 1e-12 * np.abs(serial.u).max(), m
 
 
-# --- the worked example of docs/architecture.md: a new method in a few lines ---------------------
+def discretization(case):
+    """The case of `bodies()` as a Discretization (the distributed layout builds from it)."""
+    from peri_cg.model.discretization import Discretization
+
+    name, body, _, law, _, _ = case
+    horizon = {"bar": 3.0, "block-lps": 0.2015}.get(name, 0.3015)
+    cracks = [pc.SegmentCrack([0.8, 0.0], [0.8, 0.35])] if body.dim == 2 else []
+    return Discretization(body, horizon, law, cracks)
+
+
+def distributed(case, method, options, comm):
+    """The hierarchy of `build` on the distributed layout across `comm`."""
+    from peri_cg.coarsening.distributed_hierarchy import hierarchy_on, level0
+
+    disc = discretization(case)
+    K0, labels = level0(disc, comm)
+    return hierarchy_on(disc, K0, labels, comm, case[5], pull_problem(disc.body, disc.dof).nodes_to_keep(),
+                        methods.make(method, **options))
+
+
+def distributed_variants():
+    return [(name, options) for name, entry in METHODS.items() if entry.distributed
+            for options in entry.method.EXAMPLES]
+
+
+@pytest.mark.mpi
+@pytest.mark.parametrize("variant", distributed_variants(), ids=variant_id)
+@pytest.mark.parametrize("case", bodies(), ids=lambda case: case[0])
+def test_both_layouts_build_the_same_levels(case, variant, PETSc):
+    serial, problem = build(case, *variant)
+    with serial, distributed(case, *variant, PETSc.COMM_WORLD) as spread:
+        for m in range(1, len(serial)):
+            mine, want = spread[m], serial[m]
+            assert np.array_equal(mine.nodes, want.nodes)
+            u = np.random.default_rng(m).standard_normal(want.n_dofs)
+            assert np.abs(mine.operator @ u - want.operator @ u).max() <= 1e-12 * np.abs(want.operator @ u).max()
+            v = mine.transfer.prolong(u)
+            assert np.abs(v - want.transfer.prolong(u)).max() <= 1e-12 * np.abs(v).max()
+            bound = want.stats.get("error_bound", 0.0)
+            assert mine.stats.get("error_bound", 0.0) == pytest.approx(bound, rel=1e-9, nan_ok=True)
+        check_symmetric_with_rigid_nullspace(spread)
+        check_galerkin_identity(spread)
+        if METHODS[variant[0]].scene:
+            check_invariance(spread, problem, PETSc.COMM_WORLD)
+
+
+# --- the worked examples of docs/architecture.md: a new method in a few lines --------------------
 
 class NumpySchur(Coarsener):
     """Exact condensation with numpy alone: K^m = S^T K^{m-1} S with S = [I; -K_ff^-1 K_fc] dense."""
@@ -285,3 +339,31 @@ def test_a_new_method_registered_in_one_line_passes_the_contract(monkeypatch, tm
             A, B = hierarchy[m].operator.to_dense(), exact[m].operator.to_dense()
             assert np.abs(A - B).max() <= 1e-10 * np.abs(B).max()
         exact.close()
+
+
+class LinearGalerkin(Coarsener):
+    """A sparse level on any layout: K^m = P_0^T K^0 P_0, P_0 the linear interpolation."""
+
+    name = "linear_galerkin"
+
+    def build(self, hierarchy, m):
+        P = hierarchy.layout.first_guess(hierarchy, m)    # an operator on the hierarchy's layout
+        K = hierarchy.levels[0].operator.galerkin(P)       # the one P^T K P, on any backend
+        self.built += [P, K]                               # destroyed when the hierarchy closes
+        return LevelBuild(K, SparseTransfer(P, 0, m), {"error_bound": float("nan")})
+
+    def transfer(self, hierarchy, fine, coarse):
+        return from_level_0(hierarchy, fine, coarse)
+
+
+@pytest.mark.mpi
+def test_a_new_sparse_method_registered_in_one_line_runs_distributed(monkeypatch, PETSc):
+    monkeypatch.setitem(METHODS, "linear_galerkin", methods.Entry(LinearGalerkin, scene=False, distributed=True))
+    for case in bodies():
+        serial, _ = build(case, "linear_galerkin", {})
+        with serial, distributed(case, "linear_galerkin", {}, PETSc.COMM_WORLD) as spread:
+            for m in range(1, len(serial)):
+                A, B = spread[m].K, serial[m].K  # .K of a distributed level: gathered
+                assert abs(A - B).max() <= 1e-12 * abs(B).max(), (case[0], m)
+            check_symmetric_with_rigid_nullspace(spread)
+            check_galerkin_identity(spread)

@@ -17,6 +17,8 @@ Queries and products (whole vectors in and out on every rank):
     nonzeros, memory_bytes, symmetry_error(), node_graph(dof)  (pieces)
     block(rows, cols)      the sub-operator K[rows][:, cols], same backend; dense_block: ndarray
     row_block(rows)        K[rows] with every column, same backend
+    local_entries(comm, block_size)  (rows, cols, values) of this rank's rows (global indices) in
+                           the node-range split of `comm` (a distributed Mat: its own rows)
     dense_rows(rows)       K[rows] as a dense ndarray on every rank (a refinement region)
     to_dense(), array      the whole matrix (scipy CSR or ndarray) for files and tests
 
@@ -80,6 +82,17 @@ class LevelOperator:
     def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None) -> LevelOperator:
         """Symmetric P^T K P (each backend: linalg/local.py, linalg/petsc_operator.py)."""
         raise NotImplementedError
+
+    def local_entries(self, comm, block_size: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This rank's rows of a matrix held whole on every process (node ranges of `comm`)."""
+        import scipy.sparse as sp
+
+        from peri_cg.linalg.petsc import node_range
+
+        first, stop = (b * block_size for b in node_range(self.n // block_size, comm))
+        rows = sp.coo_matrix(self.dense_rows(np.arange(first, stop)) if not self.stored else self.array[first:stop])
+        keep = rows.data != 0
+        return rows.row[keep] + first, rows.col[keep], rows.data[keep]
 
     def norm_inf(self) -> float:
         return float(self.scaled_abs_row_sums(np.ones(self.n)).max()) if self.n else 0.0

@@ -195,6 +195,14 @@ class PetscOperator(LevelOperator):
         comm.Allreduce(MPI.IN_PLACE, columns)
         return float(min(np.sqrt(squares), np.sqrt(float(columns.max(initial=0.0)) * inf)))
 
+    def local_entries(self, comm=None, block_size: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This rank's own rows of the Mat (global indices), without gathering."""
+        first, _ = self.mat.getOwnershipRange()
+        indptr, indices, data = self.mat.getValuesCSR()
+        rows = first + np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+        keep = data != 0
+        return rows[keep], indices[keep].astype(np.int64), data[keep]
+
     def norm_inf(self) -> float:
         from petsc4py import PETSc
 
@@ -230,6 +238,9 @@ class PetscOperator(LevelOperator):
 
     def destroy(self):
         self.mat.destroy()
+
+    def __repr__(self) -> str:  # a destroyed Mat is not asked (an error report may print a closed level)
+        return super().__repr__() if self.mat.handle else "PetscOperator(destroyed)"
 
 
 def index_set(indices: np.ndarray, comm):

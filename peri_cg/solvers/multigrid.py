@@ -27,9 +27,9 @@ free-free Galerkin block P_ff^T K_ff P_ff elsewhere (the coarse space of functio
 the constraints). The boundary nodes are on every level (coarsen(keep=problem.nodes_to_keep())).
 
 Distribution. Each P~ is an MPIAIJ whose rows follow the node-range split of the finer level and
-whose columns that of the coarser (petsc.node_range), block size = DOFs per node. With
-`solve_multigrid` the hierarchy itself (P in scipy, node sets) is replicated on every rank;
-`solve_multigrid_distributed` takes a distributed hierarchy, whose P is an MPIAIJ already.
+whose columns that of the coarser (petsc.node_range), block size = DOFs per node, from the rows
+each rank holds of the hierarchy's transfer: one code for a replicated hierarchy (P in scipy on
+every rank) and a distributed one (P an MPIAIJ), nothing gathered.
 
 Options, all under the prefix (default "mg_"); defaults are set in code, the command line wins:
 -mg_ksp_type cg, -mg_ksp_norm_type unpreconditioned (iterations count the true residual: the same
@@ -53,6 +53,7 @@ import scipy.sparse as sp
 
 from peri_cg.errors import InputError, SolverError
 from peri_cg.linalg import petsc as pp
+from peri_cg.linalg.operator import DenseOperator
 from peri_cg.solvers.problem import Displacement, Problem, Solution, petsc_failure
 from peri_cg.solvers.systems import in_place_system
 
@@ -79,16 +80,29 @@ def option_defaults(prefix: str, defaults: dict):
             opts.delValue(name)
 
 
-def constrained_interpolation(hierarchy, problem: Problem, fine: int, coarse: int) -> sp.csr_matrix:
-    """P~ from level `coarse` to level `fine` (see the module docstring): free rows and columns of
-    the hierarchy's transfer, the identity between the constrained DOFs of the two levels."""
+def interpolation(hierarchy, problem: Problem, fine: int, coarse: int, comm):
+    """P~ from level `coarse` to level `fine` as a PETSc AIJ on `comm` (see the module docstring):
+    the free rows and columns of the hierarchy's transfer, the identity between the constrained
+    DOFs of the two levels; rows by the node ranges of the finer level, columns by the coarser's.
+    Each rank contributes the rows it holds of the transfer (`LevelOperator.local_entries`: its
+    node range of a replicated P, its own rows of a distributed one); nothing is gathered."""
     transfer = hierarchy.transfer(coarse, fine)
-    P = sp.coo_matrix(transfer.P.array if hasattr(transfer, "P") else transfer.matrix())
     lf, lc = hierarchy.levels[fine], hierarchy.levels[coarse]
-    rows, cols, data = _free_entries(P.row, P.col, P.data, problem, lf, lc)
-    i_rows, i_cols = _constrained_identity(problem, lf, lc)
-    return sp.csr_matrix((np.concatenate([data, np.ones(len(i_rows))]),
-                          (np.concatenate([rows, i_rows]), np.concatenate([cols, i_cols]))), shape=P.shape)
+    P = transfer.P if hasattr(transfer, "P") else DenseOperator(transfer.matrix())
+    rows, cols, data = _free_entries(*P.local_entries(comm, lf.dof), problem, lf, lc)
+    if comm.getRank() == 0:  # the identity between constrained DOFs, once
+        i_rows, i_cols = _constrained_identity(problem, lf, lc)
+        rows, cols = np.concatenate([rows, i_rows]), np.concatenate([cols, i_cols])
+        data = np.concatenate([data, np.ones(len(i_rows))])
+    return pp.matrix_from_triplets(rows, cols, data, (lf.n_dofs, lc.n_dofs), lf.dof, comm)
+
+
+def constrained_interpolation(hierarchy, problem: Problem, fine: int, coarse: int) -> sp.csr_matrix:
+    """`interpolation` on one process, as scipy CSR (tests, figures)."""
+    from petsc4py import PETSc
+
+    with pp.destroying(interpolation(hierarchy, problem, fine, coarse, PETSc.COMM_SELF)) as M:
+        return pp.gather_matrix(M)
 
 
 def _free_entries(rows, cols, data, problem: Problem, lf, lc):
@@ -104,22 +118,6 @@ def _constrained_identity(problem: Problem, lf, lc):
     """(rows, cols) of the identity between the constrained DOFs of level lc and the same DOFs of lf."""
     fixed_c = problem.constraints(lc)[0]
     return lc.dof * lf.local(lc.nodes[fixed_c // lc.dof]) + fixed_c % lc.dof, fixed_c
-
-
-def distributed_interpolation(P: sp.csr_matrix, dof: int, comm):
-    """P as a PETSc AIJ: rows by the node-range split of the finer level, columns by the coarser's."""
-    from petsc4py import PETSc
-
-    n_fine, n_coarse = P.shape[0] // dof, P.shape[1] // dof
-    r0, r1 = pp.node_range(n_fine, comm)
-    c0, c1 = pp.node_range(n_coarse, comm)
-    local = sp.csr_matrix(P[r0 * dof:r1 * dof])
-    local.sort_indices()
-    csr = (local.indptr.astype(PETSc.IntType), local.indices.astype(PETSc.IntType), local.data)
-    sizes = (((r1 - r0) * dof, P.shape[0]), ((c1 - c0) * dof, P.shape[1]))
-    M = PETSc.Mat().createAIJ(sizes, bsize=dof, csr=csr, comm=comm)
-    M.assemble()
-    return M
 
 
 def operator_complexity(pc) -> float:
@@ -225,10 +223,9 @@ def solve_multigrid(hierarchy, problem: Problem, comm, prefix: str = "mg_", leve
     own build, in `hierarchy[m].seconds`), solve_seconds, operator_complexity, relative_residual.
     """
     chosen = mg_levels(hierarchy, levels)
-    dof = hierarchy.levels[0].dof
     for m in chosen:
         hierarchy[m]  # build before the clock starts (the hierarchy's own time)
-    two_level = len(chosen) == 2 and hierarchy[chosen[-1]].operator.kind in ("sparse", "dense", "petsc")
+    two_level = len(chosen) == 2 and hierarchy[chosen[-1]].operator.stored
 
     def configure(ksp, A, owned):
         pc = ksp.getPC()
@@ -236,8 +233,7 @@ def solve_multigrid(hierarchy, problem: Problem, comm, prefix: str = "mg_", leve
         pc.setMGLevels(len(chosen))
         coarse_to_fine = chosen[::-1]  # PETSc numbers its levels from the coarsest (0)
         for l in range(1, len(chosen)):
-            P = constrained_interpolation(hierarchy, problem, coarse_to_fine[l], coarse_to_fine[l - 1])
-            owned.append(distributed_interpolation(P, dof, comm))
+            owned.append(interpolation(hierarchy, problem, coarse_to_fine[l], coarse_to_fine[l - 1], comm))
             pc.setMGInterpolation(l, owned[-1])  # the PC keeps its own reference
         if two_level:
             use_coarse_operator(pc, A, hierarchy[chosen[-1]], problem, comm, owned)
@@ -255,80 +251,17 @@ def use_coarse_operator(pc, A, coarse, problem: Problem, comm, owned: list) -> N
     P~^T A P~ = K^m there and the identity at the constraints; MatPtAP is skipped (on 2 ranks its
     product data were most of the distributed solve's memory). The finest level's smoother gets
     the constrained K^0 `A`, which PCMG would otherwise take from the Galerkin set-up."""
-    from petsc4py import PETSc
-
-    from peri_cg.linalg.operator import PetscOperator
-
     fixed = problem.constraints(coarse)[0]
-    if isinstance(coarse.operator, PetscOperator):  # distributed: the zeroed entries stay stored
-        Am = coarse.operator.mat.duplicate(copy=True)
-        lo, hi = Am.getOwnershipRange()
-        Am.zeroRowsColumns(fixed[(fixed >= lo) & (fixed < hi)].astype(PETSc.IntType), diag=1.0)
-    else:  # replicated: this rank's rows, the constrained couplings dropped, not stored as zeros
-        first, stop = pp.node_range(coarse.n_nodes, comm)
-        free = np.ones(coarse.n_dofs)
-        free[fixed] = 0.0
-        K = sp.csr_matrix(coarse.operator.array)
-        rows = sp.diags(free[first * coarse.dof:stop * coarse.dof]) @ K[first * coarse.dof:stop * coarse.dof] @ sp.diags(free)
-        identity = sp.csr_matrix(sp.diags(1.0 - free).tocsr()[first * coarse.dof:stop * coarse.dof])
-        rows = sp.csr_matrix(rows + identity)
-        rows.eliminate_zeros()
-        Am = pp.matrix_from_rows(rows, coarse.n_dofs, coarse.dof, comm)
+    free = np.ones(coarse.n_dofs, dtype=bool)
+    free[fixed] = False
+    rows, cols, data = coarse.operator.local_entries(comm, coarse.dof)
+    inside = free[rows] & free[cols]  # the constrained couplings dropped, not stored as zeros
+    first, stop = (b * coarse.dof for b in pp.node_range(coarse.n_nodes, comm))
+    mine = fixed[(fixed >= first) & (fixed < stop)]
+    local = sp.csr_matrix((np.concatenate([data[inside], np.ones(len(mine))]),
+                           (np.concatenate([rows[inside], mine]) - first, np.concatenate([cols[inside], mine]))),
+                          shape=(stop - first, coarse.n_dofs))
+    Am = pp.matrix_from_rows(local, coarse.n_dofs, coarse.dof, comm)
     owned.append(Am)
     pc.getMGCoarseSolve().setOperators(Am)
     pc.getMGSmoother(1).setOperators(A)
-
-
-def distributed_constrained_interpolation(hierarchy, problem: Problem, fine: int, coarse: int, comm):
-    """`constrained_interpolation` of a distributed hierarchy (coarsening/distributed_hierarchy.py), built
-    from each rank's rows of P^{0<-coarse} without gathering them: the rows at the nodes of level
-    `fine`, restricted to the free DOFs, plus the identity between the constrained DOFs; laid out
-    by the node ranges of the two levels."""
-    lf, lc = hierarchy[fine], hierarchy[coarse]
-    dof = lc.dof
-    P = lc.transfer.P.mat
-    first, _ = P.getOwnershipRange()
-    indptr, indices, data = P.getValuesCSR()
-    rows = first + np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
-    if fine > 0:  # level-0 DOFs to level-`fine` DOFs; the rows of other nodes are not on that level
-        position = np.full(hierarchy.levels[0].nodes.size, -1, dtype=np.int64)
-        position[lf.nodes] = np.arange(lf.n_nodes)
-        node = position[rows // dof]
-        on_level = node >= 0
-        rows, indices, data = dof * node[on_level] + rows[on_level] % dof, indices[on_level], data[on_level]
-    rows, indices, data = _free_entries(rows, indices, data, problem, lf, lc)
-    if comm.getRank() == 0:  # the identity between constrained DOFs, once
-        i_rows, i_cols = _constrained_identity(problem, lf, lc)
-        rows, indices = np.concatenate([rows, i_rows]), np.concatenate([indices, i_cols])
-        data = np.concatenate([data, np.ones(len(i_rows))])
-    return pp.matrix_from_triplets(rows, indices, data, (lf.n_dofs, lc.n_dofs), dof, comm)
-
-
-def solve_multigrid_distributed(hierarchy, problem: Problem, comm, prefix: str = "mg_",
-                                levels: Sequence[int] | None = None, rtol: float = 1e-10) -> tuple[Solution, dict]:
-    """`solve_multigrid` on a distributed hierarchy: K^0 and every interpolation are the
-    hierarchy's own PETSc Mats across the ranks (no rank gathers K^0 or P).
-
-    A two-level cycle (levels=[0, m]) takes the hierarchy's K^m as its coarse operator instead of
-    a Galerkin product (`use_coarse_operator`), as `solve_multigrid` does."""
-    chosen = mg_levels(hierarchy, levels)
-    two_level = len(chosen) == 2
-
-    def configure(ksp, A, owned):
-        pc = ksp.getPC()
-        pc.setType("mg")
-        pc.setMGLevels(len(chosen))
-        coarse_to_fine = chosen[::-1]
-        for l in range(1, len(chosen)):
-            owned.append(distributed_constrained_interpolation(hierarchy, problem, coarse_to_fine[l],
-                                                               coarse_to_fine[l - 1], comm))
-            pc.setMGInterpolation(l, owned[-1])
-        if two_level:
-            use_coarse_operator(pc, A, hierarchy[chosen[-1]], problem, comm, owned)
-
-    defaults = {"pc_type": "mg", **MG_DEFAULTS}
-    if two_level:
-        defaults["pc_mg_galerkin"] = "none"
-    solution, stats = krylov_solve(hierarchy[0], problem, comm, prefix, configure, rtol, defaults)
-    stats["levels"] = chosen
-    return solution, stats
