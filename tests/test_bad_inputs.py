@@ -196,6 +196,10 @@ CATALOGUE = [
     (mutate("body.spacing", -0.05), 2, ["body.spacing", "positive"]),
     (mutate("body.extent", [1.0]), 2, ["body.extent", "entries"]),
     (mutate("coarsening.levels", -1), 2, ["coarsening.levels", ">= 0"]),
+    (mutate("coarsening.schur_from", "sideways"), 2, ["coarsening.schur_from", "['level_0', 'previous_level']"]),
+    (mutate("coarsening.route", "sideways"), 2, ["coarsening.route", "['direct', 'level']"]),
+    (lambda s: s["coarsening"].update(route="level", schur_from="previous_level") or s, 2,
+     ["coarsening.route", "give schur_from alone"]),
     (mutate("material[0].youngs_modulus", -1.0), 2, ["youngs_modulus", "positive"]),
     (mutate("boundary[1].displacement", [0.001]), 2, ["boundary[1].displacement", "components"]),
     (mutate("boundary[1].region", "nowhere"), 2, ["boundary[1].region", "no region"]),
@@ -427,6 +431,41 @@ def test_a_tampered_cache_is_rebuilt_in_a_run(good, tmp_path, capsys, caplog):
     new, old = (json.loads((d / "report.json").read_text()) for d in (out, good))
     assert [r["end_forces"] for r in new["levels"]] == [r["end_forces"] for r in old["levels"]]
     assert not new["levels"][1]["reused_from_cache"]
+
+
+# --- the exact method's option schur_from and its deprecated name route --------------------------
+
+def test_the_old_key_route_still_runs_with_a_one_line_warning(good, tmp_path, capsys, caplog):
+    """[coarsening] route = "direct" (schur_from's old name): the same levels as schur_from = "level_0"
+    (the base scene's default), and one warning on stderr and in report.json naming the new key."""
+    scene = copy.deepcopy(BASE)
+    scene["coarsening"]["route"] = "direct"
+    out = tmp_path / "out"
+    got, err = run_cli(["run", write_scene(tmp_path, scene), "--out", str(out), "--quiet"], capsys)
+    assert got == 0, err
+    new, old = (json.loads((d / "report.json").read_text()) for d in (out, good))
+    warnings = [w for w in new["warnings"] if "deprecated" in w]
+    assert len(warnings) == 1 and "\n" not in warnings[0], new["warnings"]
+    assert "scene.toml: coarsening.route = 'direct' is deprecated" in warnings[0]
+    assert "schur_from = 'level_0'" in warnings[0]
+    assert warnings[0] in err + caplog.text  # logged as well (stderr outside pytest)
+    levels = lambda report: [(r["nodes"], r["end_forces"]) for r in report["levels"]]  # noqa: E731
+    assert levels(new) == levels(old)
+
+
+def test_a_cache_written_with_the_old_key_route_is_used(good, tmp_path):
+    from peri_cg.files.cache import load_hierarchy
+
+    model, K0, key = cache_inputs(good)
+
+    def renamed(arrays):
+        assert str(arrays.pop("method/schur_from")) == "level_0"
+        arrays["method/route"] = np.asarray("direct")
+
+    path = tampered(good, tmp_path, renamed)
+    h = load_hierarchy(path, str(np.load(path)["key"]), model.body, model.dof, 2, key, K0, seed=1)
+    assert h is not None and h.method.schur_from == "level_0"
+    h.close()
 
 
 # --- resources -----------------------------------------------------------------------------------

@@ -52,28 +52,29 @@ def built(request):
     name, body, bonds, law, dof = request.param
     K = pc.stiffness(body, bonds, law)
     levels = 2 if body.dim == 3 else 3
-    hierarchies = {route: cg.coarsen(body, K, dof, levels, clamped_keep(body), route=route) for route in cg.ROUTES}
+    hierarchies = {source: cg.coarsen(body, K, dof, levels, clamped_keep(body), schur_from=source)
+                   for source in cg.SCHUR_FROM}
     return body, K, dof, hierarchies
 
 
 def test_levels_match_dense_schur_complement(built):
     body, K, dof, hierarchies = built
-    for route, h in hierarchies.items():
+    for source, h in hierarchies.items():
         for level in h.levels[1:]:
             reference = dense_schur_reference(K, h[0].dofs(level.nodes))
-            assert np.abs(level.K - reference).max() <= 1e-11 * np.abs(reference).max(), (route, level.index)
+            assert np.abs(level.K - reference).max() <= 1e-11 * np.abs(reference).max(), (source, level.index)
 
 
-def test_direct_and_level_by_level_routes_agree(built):
+def test_schur_complements_from_level_0_and_from_the_previous_level_agree(built):
     _, _, _, hierarchies = built
-    for direct, stepwise in zip(hierarchies["direct"].levels[1:], hierarchies["level"].levels[1:]):
+    for direct, stepwise in zip(hierarchies["level_0"].levels[1:], hierarchies["previous_level"].levels[1:]):
         assert np.array_equal(direct.nodes, stepwise.nodes)
         assert np.abs(direct.K - stepwise.K).max() <= 1e-11 * np.abs(direct.K).max()
 
 
 def test_every_level_symmetric_with_rigid_nullspace(built):
     body, _, dof, hierarchies = built
-    for level in hierarchies["direct"].levels:
+    for level in hierarchies["level_0"].levels:
         K = level.K.toarray() if sp.issparse(level.K) else level.K
         assert np.abs(K - K.T).max() <= 1e-13 * np.abs(K).max()
         R = pc.rigid_body_modes(body.points[level.nodes], dof)
@@ -82,7 +83,7 @@ def test_every_level_symmetric_with_rigid_nullspace(built):
 
 def test_energy_equality_through_solution_operator(built):
     _, _, _, hierarchies = built
-    h = hierarchies["direct"]
+    h = hierarchies["level_0"]
     rng = np.random.default_rng(1)
     for m in range(1, len(h)):
         S = h.solution_operator(m)
@@ -96,7 +97,7 @@ def test_energy_equality_through_solution_operator(built):
 
 def test_volumes_conserved_and_nested(built):
     body, _, _, hierarchies = built
-    h = hierarchies["direct"]
+    h = hierarchies["level_0"]
     for below, level in zip(h.levels, h.levels[1:]):
         assert level.volumes.sum() == pytest.approx(body.volumes.sum(), rel=1e-13)
         assert np.all(np.isin(level.nodes, below.nodes))
@@ -251,15 +252,55 @@ def test_problem_input_errors():
 def test_operators_are_built_only_when_needed():
     body = pc.grid([1.6, 0.8], 0.1)
     K = pc.stiffness(body, pc.find_bonds(body, 0.3015), pc.BondBased(youngs_modulus=1.0))
-    h = cg.coarsen(body, K, 2, 3, clamped_keep(body), route="direct", build=[])
+    h = cg.coarsen(body, K, 2, 3, clamped_keep(body), schur_from="level_0", build=[])
     assert [lev.built for lev in h.levels] == [True, False, False, False]
     h[3]
     assert [lev.built for lev in h.levels] == [True, False, False, True]
     assert h.counts == {"schur_from_level0": 1, "schur_from_dense": 0, "solution_operators": 0, "factorizations": 0}
-    stepwise = cg.coarsen(body, K, 2, 3, clamped_keep(body), route="level", build=[])
+    stepwise = cg.coarsen(body, K, 2, 3, clamped_keep(body), schur_from="previous_level", build=[])
     stepwise[3]
     assert stepwise.counts["schur_from_level0"] == 1 and stepwise.counts["schur_from_dense"] == 2
     assert np.abs(stepwise[3].K - h[3].K).max() <= 1e-11 * np.abs(h[3].K).max()
+
+
+@pytest.mark.parametrize("old, new", [("direct", "level_0"), ("level", "previous_level")])
+def test_the_old_option_route_still_works_with_a_deprecation_warning(old, new):
+    """route = "direct" | "level" (the exact method's option before schur_from) is mapped to schur_from
+    with a one-line DeprecationWarning naming the new key and value; the levels are the same."""
+    body = pc.grid([1.6, 0.8], 0.1)
+    K = pc.stiffness(body, pc.find_bonds(body, 0.3015), pc.BondBased(youngs_modulus=1.0))
+    with pytest.warns(DeprecationWarning) as caught:
+        before = cg.coarsen(body, K, 2, 3, clamped_keep(body), route=old)
+    message = str(caught[0].message)
+    assert len(caught) == 1 and "\n" not in message, message
+    assert f"coarsening.route = {old!r} is deprecated" in message and f"schur_from = {new!r}" in message
+    after = cg.coarsen(body, K, 2, 3, clamped_keep(body), schur_from=new)
+    assert before.method.options == after.method.options == {"schur_from": new}
+    assert before.method.describe() == after.method.describe() == f"method 'exact' (schur_from {new!r})"
+    assert before.counts == after.counts
+    for a, b in zip(before.levels, after.levels):
+        assert np.array_equal(a.nodes, b.nodes) and np.array_equal(a.volumes, b.volumes)
+        assert np.abs(a.K - b.K).max() <= 1e-14 * np.abs(b.K).max()
+
+
+@pytest.mark.parametrize("options, field, words", [
+    ({"schur_from": "sideways"}, "coarsening.schur_from",
+     ["schur_from", "'sideways'", "['level_0', 'previous_level']"]),
+    ({"route": "sideways"}, "coarsening.route", ["'sideways'", "schur_from", "['level_0', 'previous_level']"]),
+    ({"route": "level", "schur_from": "previous_level"}, "coarsening.route", ["give schur_from alone"]),
+])
+def test_a_bad_schur_from_names_the_field_and_the_valid_values(options, field, words):
+    with pytest.raises(pc.InputError) as error:
+        cg.make("exact", **options)
+    assert error.value.field == field
+    for word in words:
+        assert word in str(error.value), (word, str(error.value))
+
+
+def test_a_cache_written_with_the_old_option_name_loads_as_the_same_method():
+    method = cg.Exact.from_cache({"route": np.asarray("level")})
+    assert method.schur_from == "previous_level" and method.describe() == cg.Exact("previous_level").describe()
+    assert set(cg.Exact().cache_fields()) == {"schur_from"}
 
 
 @pytest.mark.mpi

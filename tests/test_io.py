@@ -272,7 +272,7 @@ def test_sigkill_during_save_hierarchy(saved, tmp_path, previous):
 
         body = pc.grid([1.6, 0.8], 0.1)
         h = io.load_hierarchy({str(source)!r}, {KEY!r}, body)
-        h.method = Exact(route="level")  # a different archive from the previous one
+        h.method = Exact(schur_from="previous_level")  # a different archive from the previous one
         sys.path.insert(0, {TESTS!r})
         from dying_writer import kill_savez_after
 

@@ -206,9 +206,14 @@ def _estimates(runner, model) -> None:
 
 
 def _method(runner):
-    from peri_cg.coarsening.methods import from_scene
+    import logging
 
-    return from_scene(runner.scene.section("coarsening"))
+    from peri_cg.app.stages.model import scene_method
+
+    method, deprecated = scene_method(runner.scene)
+    for text in deprecated:  # `check`: on stderr (a run also lists them in report.json's warnings)
+        logging.getLogger("peri_cg.app.cli").warning("%s", text)
+    return method
 
 
 @_scene_command

@@ -8,10 +8,10 @@
     exact.py       Silling's exact condensation (Schur complements)
 """
 from peri_cg.coarsening.base import Coarsener, LevelBuild
-from peri_cg.coarsening.exact import ROUTES, Exact
+from peri_cg.coarsening.exact import SCHUR_FROM, Exact
 from peri_cg.coarsening.hierarchy import Hierarchy, Level, coarsen
 from peri_cg.coarsening.methods import METHODS, make
 from peri_cg.coarsening.selection import FLOATING, aggregate_volumes, lattice_index, level_nodes, select_retained
 
-__all__ = ["Coarsener", "Exact", "FLOATING", "Hierarchy", "LevelBuild", "Level", "METHODS", "ROUTES",
+__all__ = ["Coarsener", "Exact", "FLOATING", "Hierarchy", "LevelBuild", "Level", "METHODS", "SCHUR_FROM",
            "aggregate_volumes", "coarsen", "lattice_index", "level_nodes", "make", "select_retained"]

@@ -6,11 +6,13 @@ of the excluded nodes "float" (static condensation):
     S = [I; -K_ff^-1 K_fc]           u^fine = S u^coarse
     K^coarse = K_cc - K_cf K_ff^-1 K_fc     (the Schur complement; equals S^T K^fine S)
 
-Schur complements compose (the quotient property), so K^m can be computed level by level
-(route "level": a dense Schur complement of K^{m-1}) or straight from the sparse K^0 (route
-"direct": one MUMPS factorization of K^0 with the level-m DOFs as its Schur block). Both agree
-to round-off (tests/test_coarsen.py); "direct" is the default (up to 4x more accurate at contrast
-1e9, docs/stability.md).
+Schur complements compose (the quotient property), so K^m can be condensed from the previous
+level (`schur_from = "previous_level"`: a dense Schur complement of K^{m-1}) or straight from the
+sparse K^0 (`schur_from = "level_0"`: one MUMPS factorization of K^0 with the level-m DOFs as its
+Schur block). Both agree to round-off (tests/test_coarsen.py); "level_0" is the default (up to 4x
+more accurate at contrast 1e9, docs/stability.md). The option's old name, `route` ("direct" for
+"level_0", "level" for "previous_level"), still works with a DeprecationWarning: it is not the
+[parallel] route.
 
 The transfer from level m to any finer level `to` is exact in one step from K^to (the quotient
 property again): its factorization of K^to_ff is cached per (to, m) and serves refinement,
@@ -21,32 +23,46 @@ inverse decays only about 10x per 0.6 length units on the composite bar.)
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from peri_cg.coarsening.base import Coarsener, LevelBuild, dense_galerkin
+from peri_cg.errors import InputError
 from peri_cg.linalg.operator import LevelOperator
 
-ROUTES = ("direct", "level")
+SCHUR_FROM = ("level_0", "previous_level")   # what every level's Schur complement is condensed from
+OLD_NAMES = {"direct": "level_0", "level": "previous_level"}   # the deprecated `route` values
 
 
 class Exact(Coarsener):
     name = "exact"
-    SCHEMA = {"route": (str, False, ROUTES)}
-    EXAMPLES = [{"route": "direct"}, {"route": "level"}]
+    # `route` is schur_from's deprecated name (its old values), accepted and mapped by __init__.
+    SCHEMA = {"schur_from": (str, False, SCHUR_FROM), "route": (str, False, tuple(OLD_NAMES))}
+    EXAMPLES = [{"schur_from": "level_0"}, {"schur_from": "previous_level"}]
 
-    def __init__(self, route: str = "direct"):
-        super().__init__(route=route)
-        if route not in ROUTES:
-            from peri_cg.errors import InputError
-
-            raise InputError(f"coarsening route {route!r} is unknown; use one of {list(ROUTES)}",
-                             field="coarsening.route")
-        self.route = route
+    def __init__(self, schur_from: str | None = None, route: str | None = None):
+        if route is not None:
+            schur_from = renamed_route(route, schur_from)
+        schur_from = SCHUR_FROM[0] if schur_from is None else schur_from
+        super().__init__(schur_from=schur_from)
+        if schur_from not in SCHUR_FROM:
+            raise InputError(f"coarsening.schur_from {schur_from!r} is unknown; use one of {list(SCHUR_FROM)}",
+                             field="coarsening.schur_from")
+        self.schur_from = schur_from
         self._transfers: dict[tuple[int, int], ExactTransfer] = {}
+
+    @classmethod
+    def from_cache(cls, fields: dict) -> Exact:
+        """A cache written under the old name (method/route) loads as the same method, silently."""
+        fields = dict(fields)
+        if "route" in fields:
+            fields["schur_from"] = np.asarray(OLD_NAMES[str(fields.pop("route"))])
+        return super().from_cache(fields)
 
     def build(self, hierarchy, m: int) -> LevelBuild:
         level = hierarchy.levels[m]
-        if self.route == "direct" or m == 1:
+        if self.schur_from == "level_0" or m == 1:
             level0 = hierarchy.levels[0]
             K = level0.operator.schur(level0.dofs(level.nodes))
             hierarchy.counts["schur_from_level0"] += 1
@@ -74,6 +90,20 @@ class Exact(Coarsener):
         for transfer in self._transfers.values():
             transfer.release()
         self._transfers.clear()
+
+
+def renamed_route(route, schur_from=None) -> str:
+    """schur_from for the deprecated option `route` ("direct" | "level"), with a one-line
+    DeprecationWarning naming the new key and value (InputError for an unknown value or both keys)."""
+    if route not in OLD_NAMES:
+        raise InputError(f"coarsening.route {route!r} is unknown; route is the deprecated name of schur_from: use "
+                         f"schur_from = one of {list(SCHUR_FROM)}", field="coarsening.route")
+    if schur_from is not None:
+        raise InputError("route is the deprecated name of schur_from; give schur_from alone", field="coarsening.route")
+    new = OLD_NAMES[route]
+    warnings.warn(f"coarsening.route = {route!r} is deprecated (it is not the [parallel] route); write "
+                  f"schur_from = {new!r}", DeprecationWarning, stacklevel=3)
+    return new
 
 
 class ExactTransfer:

@@ -296,7 +296,7 @@ def check(spectrum: LevelSpectrum, tolerance: float | None = None, warn_only: bo
     if negative:
         problems.append(f"level {m} lost definiteness: smallest eigenvalue {spectrum.lambda_min:.3e} against "
                         f"largest {spectrum.lambda_max:.3e}; likely cause: round-off in the Schur complement "
-                        f"(stiffness contrast or near-incompressible LPS); try route 'direct' or fewer levels")
+                        f"(stiffness contrast or near-incompressible LPS); try schur_from = 'level_0' or fewer levels")
     if spectrum.negative_diagonal:
         problems.append(f"level {m} lost definiteness: {spectrum.negative_diagonal} negative diagonal entries; "
                         f"likely cause: round-off in the Schur complement of a part held only through a "

@@ -71,15 +71,16 @@ def compare(solutions: list[Solution], hierarchy: Hierarchy, reference_force: st
     return out
 
 
-def run_levels(body, K0, dof: int, problem: Problem, levels: int, keep=(), route: str = "direct",
-               comm=None) -> tuple[Hierarchy, list[Solution]]:
-    """Build the hierarchy (keeping the boundary nodes and `keep`) and solve on every level
-    (distributed over `comm`, default PETSc.COMM_WORLD)."""
+def run_levels(body, K0, dof: int, problem: Problem, levels: int, keep=(), comm=None,
+               **options) -> tuple[Hierarchy, list[Solution]]:
+    """Build the exact hierarchy (keeping the boundary nodes and `keep`; `options` the exact
+    method's, e.g. schur_from="previous_level") and solve on every level (distributed over `comm`,
+    default PETSc.COMM_WORLD)."""
     from petsc4py import PETSc
 
     comm = comm or PETSc.COMM_WORLD
     keep = np.union1d(problem.nodes_to_keep(), np.asarray(keep, dtype=np.int64))
-    hierarchy = coarsen(body, K0, dof, levels, keep, route=route)
+    hierarchy = coarsen(body, K0, dof, levels, keep, **options)
     solutions = [solve(hierarchy[m], problem, comm) for m in range(levels + 1)]
     return hierarchy, solutions
 

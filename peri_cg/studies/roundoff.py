@@ -3,9 +3,9 @@
 A 40 x 40 plate (h = 0.025, delta = 3.015 h, bond-based plane stress, thickness 10 h), left two node
 columns clamped, right two pulled by 1e-3 of the length, with a stiff disc (radius 0.2 of the side,
 at the centre: held only through the soft matrix) or a stiff layer (0.4 <= y <= 0.6, end to end)
-at contrast 1e3, 1e6, 1e9. Levels 1..5 with both routes of coarsening.hierarchy.coarsen
-("direct": every K^m from the sparse K^0 by one MUMPS factorization; "level": K^m from the dense
-K^{m-1}), solved with solvers.problem.solve with and without its symmetric diagonal scaling of
+at contrast 1e3, 1e6, 1e9. Levels 1..5 with both settings of the exact method's `schur_from`
+("level_0": every K^m from the sparse K^0 by one MUMPS factorization; "previous_level": K^m from
+the dense K^{m-1}), solved with solvers.problem.solve with and without its symmetric diagonal scaling of
 the dense levels (`scaling`) and with 0 or 1 step of iterative refinement (CONFIGS). Measured
 per level m, with u_exact the exact solution of the stored level-0 equations
 (solvers.reference.reference_solution) and every difference relative to max |u_exact|:
@@ -15,7 +15,7 @@ per level m, with u_exact the exact solution of the stored level-0 equations
   nodes, so this is the true error of level m;
 * its operator part: the exact solution of the *computed* K^m against u_exact -- what the Schur
   complement's round-off alone costs;
-* the soft-region difference between the routes (max over soft nodes |u_direct - u_level| /
+* the soft-region difference between the two (max over soft nodes |u_level_0 - u_previous_level| /
   max |u_exact| there) and the scaled condition number of the constrained level (stability).
 
 `run()` returns every number (a dict, JSON-ready); `markdown(data)` the tables of
@@ -29,6 +29,7 @@ import time
 import numpy as np
 
 import peri_cg as pc
+from peri_cg.coarsening.exact import SCHUR_FROM
 from peri_cg.coarsening.hierarchy import coarsen
 from peri_cg.examples import bb, block
 from peri_cg.solvers import stability
@@ -38,7 +39,6 @@ from peri_cg.studies.invariance import compare, displacement_difference, invaria
 
 N, H, LEVELS = 40, 0.025, 5
 CONTRASTS = (1e3, 1e6, 1e9)
-ROUTES = ("direct", "level")
 EPS = np.finfo(float).eps
 # The solve options compared: (name, scaling, refinement steps). The first is solve's default.
 CONFIGS = [("scaled", True, 1), ("scaled", True, 0), ("unscaled", False, 1), ("unscaled", False, 0)]
@@ -61,7 +61,7 @@ def config_name(name: str, refinement: int) -> str:
 
 
 def measure_case(geometry: str, contrast: float, log=print) -> dict:
-    """Every measure of one plate (geometry in GEOMETRIES) at one contrast, both routes."""
+    """Every measure of one plate (geometry in GEOMETRIES) at one contrast, both settings of schur_from."""
     from petsc4py import PETSc
 
     t0 = time.perf_counter()
@@ -70,13 +70,13 @@ def measure_case(geometry: str, contrast: float, log=print) -> dict:
     soft = body.material == 0
     K0 = pc.stiffness(body, s.bonds, s.materials)
     keep = problem.nodes_to_keep()
-    out = {"geometry": geometry, "contrast": contrast, "dofs": body.n_nodes * 2, "routes": {}}
-    hier = {route: coarsen(body, K0, 2, LEVELS, keep, route=route) for route in ROUTES}
-    reference = reference_solution(hier["direct"][0], problem)
+    out = {"geometry": geometry, "contrast": contrast, "dofs": body.n_nodes * 2, "schur_from": {}}
+    hier = {source: coarsen(body, K0, 2, LEVELS, keep, schur_from=source) for source in SCHUR_FROM}
+    reference = reference_solution(hier["level_0"][0], problem)
     assert reference.u is not None, reference.reason
     exact0 = reference.u
     default_solutions = {}
-    for route, h in hier.items():
+    for source, h in hier.items():
         rec = {"invariance": {}, "error": {}}
         for name, scaling, refinement in CONFIGS:
             key = config_name(name, refinement)
@@ -85,19 +85,19 @@ def measure_case(geometry: str, contrast: float, log=print) -> dict:
             rec["invariance"][key] = [invariance_error(r) for r in compare(sols, h, "right")]
             rec["error"][key] = [displacement_difference(x.u, h[x.level].nodes, exact0) for x in sols]
             if key == DEFAULT:
-                default_solutions[route] = sols
+                default_solutions[source] = sols
         rec["operator"] = [_operator_error(h[m], problem, exact0) for m in range(LEVELS + 1)]
-        out["routes"][route] = rec
-    direct, level = default_solutions["direct"], default_solutions["level"]
-    out["soft_route_difference"] = [
-        relative_difference(direct[m].u[soft[hier["direct"][m].nodes]], level[m].u[soft[hier["level"][m].nodes]],
-                            np.abs(exact0[soft]).max())
+        out["schur_from"][source] = rec
+    level0, previous = default_solutions["level_0"], default_solutions["previous_level"]
+    out["soft_difference"] = [
+        relative_difference(level0[m].u[soft[hier["level_0"][m].nodes]],
+                            previous[m].u[soft[hier["previous_level"][m].nodes]], np.abs(exact0[soft]).max())
         for m in range(LEVELS + 1)]
-    out["cond"] = [_condition(hier["direct"][m], body.points, problem) for m in range(LEVELS + 1)]
+    out["cond"] = [_condition(hier["level_0"][m], body.points, problem) for m in range(LEVELS + 1)]
     out["seconds"] = time.perf_counter() - t0
-    errors = {route: " ".join(f"{x:.1e}" for x in out["routes"][route]["error"][DEFAULT]) for route in ROUTES}
-    log(f"{geometry:<9} {contrast:.0e}: error vs exact L0..{LEVELS} direct {errors['direct']} | "
-        f"level {errors['level']}  ({out['seconds']:.0f} s)")
+    errors = {s: " ".join(f"{x:.1e}" for x in out["schur_from"][s]["error"][DEFAULT]) for s in SCHUR_FROM}
+    log(f"{geometry:<9} {contrast:.0e}: error vs exact L0..{LEVELS} level_0 {errors['level_0']} | "
+        f"previous_level {errors['previous_level']}  ({out['seconds']:.0f} s)")
     return out
 
 
@@ -129,15 +129,15 @@ def summary(results: list[dict]) -> dict:
     """Growth with contrast (error / (contrast eps)) and per level (geometric mean factor L1 -> L5)."""
     out = {}
     for r in results:
-        for route in ROUTES:
-            err = r["routes"][route]["error"][DEFAULT]
-            op = r["routes"][route]["operator"]
+        for source in SCHUR_FROM:
+            err = r["schur_from"][source]["error"][DEFAULT]
+            op = r["schur_from"][source]["operator"]
             coarse = err[1:]
-            out[f"{r['geometry']} {r['contrast']:.0e} {route}"] = {
+            out[f"{r['geometry']} {r['contrast']:.0e} {source}"] = {
                 "worst_error": max(err), "worst_over_contrast_eps": max(err) / (r["contrast"] * EPS),
                 "level0_error": err[0], "worst_operator": max(op[1:]),
                 "per_level_factor": (coarse[-1] / coarse[0]) ** (1 / (len(coarse) - 1)) if coarse[0] > 0 else None,
-                "worst_invariance": max(r["routes"][route]["invariance"][DEFAULT][1:])}
+                "worst_invariance": max(r["schur_from"][source]["invariance"][DEFAULT][1:])}
     return out
 
 
@@ -154,35 +154,35 @@ def markdown(data: dict) -> str:
              f"Plate {N} x {N}, h = {H}, δ = 3.015 h; solve = peri_cg.solvers.problem.solve as shipped (scaled "
              "dense solves, 1 refinement step) unless stated.", "",
              "**A. Invariance error against level 0** (what `compare` / the pipeline's invariance stage sees):", "",
-             f"| body | contrast | route | {coarse} |", "|" + "---|" * (3 + LEVELS)]
+             f"| body | contrast | Schur from | {coarse} |", "|" + "---|" * (3 + LEVELS)]
     for r in data["cases"]:
-        for route in ROUTES:
-            lines.append(f"| {r['geometry']} | {r['contrast']:.0e} | {route} | "
-                         f"{_row(r['routes'][route]['invariance'][DEFAULT][1:])} |")
+        for source in SCHUR_FROM:
+            lines.append(f"| {r['geometry']} | {r['contrast']:.0e} | {source} | "
+                         f"{_row(r['schur_from'][source]['invariance'][DEFAULT][1:])} |")
     lines += ["", "**B. True error against the exact solution of the stored level-0 equations** "
               "(total / operator part = exact solve of the computed K^m), and the scaled condition number "
               "of the constrained level:", "",
-              f"| body | contrast | route | {levels} |", "|" + "---|" * (4 + LEVELS)]
+              f"| body | contrast | Schur from | {levels} |", "|" + "---|" * (4 + LEVELS)]
     for r in data["cases"]:
-        for route in ROUTES:
-            rr = r["routes"][route]
+        for source in SCHUR_FROM:
+            rr = r["schur_from"][source]
             cells = " | ".join(f"{e:.1e} / {o:.1e}" if m else f"{e:.1e}"
                                for m, (e, o) in enumerate(zip(rr["error"][DEFAULT], rr["operator"])))
-            lines.append(f"| {r['geometry']} | {r['contrast']:.0e} | {route} | {cells} |")
+            lines.append(f"| {r['geometry']} | {r['contrast']:.0e} | {source} | {cells} |")
         lines.append(f"| {r['geometry']} | {r['contrast']:.0e} | cond (scaled) | {_row(r['cond'])} |")
-        lines.append(f"| {r['geometry']} | {r['contrast']:.0e} | soft region, direct − level | "
-                     f"{_row(r['soft_route_difference'])} |")
+        lines.append(f"| {r['geometry']} | {r['contrast']:.0e} | soft region, level_0 − previous_level | "
+                     f"{_row(r['soft_difference'])} |")
     lines += ["", "**C. What the solve options change** (worst true error over levels 0..5):", "",
-              "| body | contrast | route | " + " | ".join(config_name(n, rf) for n, _, rf in CONFIGS) + " |",
+              "| body | contrast | Schur from | " + " | ".join(config_name(n, rf) for n, _, rf in CONFIGS) + " |",
               "|" + "---|" * (3 + len(CONFIGS))]
     for r in data["cases"]:
-        for route in ROUTES:
-            rr = r["routes"][route]["error"]
-            lines.append(f"| {r['geometry']} | {r['contrast']:.0e} | {route} | "
+        for source in SCHUR_FROM:
+            rr = r["schur_from"][source]["error"]
+            lines.append(f"| {r['geometry']} | {r['contrast']:.0e} | {source} | "
                          + _row([max(v) for v in rr.values()]) + " |")
     lines += ["", "**D. Growth** (scaled solve, 1 refinement step): worst true error / (contrast × eps), and "
               "the mean factor per level from L1 to L5:", "",
-              "| body, contrast, route | worst error | / (contrast eps) | operator part | per level |",
+              "| body, contrast, Schur from | worst error | / (contrast eps) | operator part | per level |",
               "|---|---|---|---|---|"]
     for name, v in data["summary"].items():
         lines.append(f"| {name} | {v['worst_error']:.1e} | {v['worst_over_contrast_eps']:.2g} | "

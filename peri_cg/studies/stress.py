@@ -51,7 +51,7 @@ class Case:
     group: str
     build: object                 # () -> Example
     levels: int = 3
-    route: str = "direct"
+    schur_from: str = "level_0"   # the exact method's option
     floating: str = "keep"
     pin_loose: bool = False       # prescribe a rigid motion of the loose piece at its kept anchors
     spectra: bool = True
@@ -87,7 +87,7 @@ def sci(x, digits=1) -> str:
 def run_case(case: Case, log=print) -> dict:
     """Coarsen, solve on every level, compare, spectra, checks, referee: one record (module docstring)."""
     t0 = time.perf_counter()
-    rec = {"name": case.name, "group": case.group, "levels": case.levels, "route": case.route,
+    rec = {"name": case.name, "group": case.group, "levels": case.levels, "schur_from": case.schur_from,
            "floating": case.floating, "expect": case.expect, "ref": case.ref, "warnings": [], "stability_warnings": [],
            "strict_refusal": "", "error": "", "levels_data": [], "solved_levels": []}
     s = case.build()
@@ -121,7 +121,7 @@ def _coarsen(case: Case, s: Example, K0, rec: dict):
     """(hierarchy or None, problem): the problem gains a 'loose piece' condition with pin_loose."""
     problem = s.problem
     try:
-        hierarchy = coarsen(s.body, K0, problem.dof, case.levels, problem.nodes_to_keep(), route=case.route,
+        hierarchy = coarsen(s.body, K0, problem.dof, case.levels, problem.nodes_to_keep(), schur_from=case.schur_from,
                             floating=case.floating)
     except Exception as error:  # noqa: BLE001  (every refusal is recorded, with its type)
         rec["error"] = f"coarsen: {describe_error(error)}"
@@ -298,18 +298,20 @@ def cases() -> list[Case]:
     out.append(Case("crack: 1D end cut off, refuse", "crack",
                     lambda: block((64,), crack=bar_crack(61 / 64), pulled_end=60), floating="refuse",
                     expect="refused"))
-    # Many levels: a 128 x 64 plate, delta = 2.015 h, 6 levels, both routes (the spectra of the
-    # "level" route's operators, equal to the "direct" ones to round-off, are skipped: those of the
-    # 4480-DOF dense level 1 take about two minutes). A 128 x 32 plate with a stiff disc as well.
+    # Many levels: a 128 x 64 plate, delta = 2.015 h, 6 levels, K^m from level 0 and from the previous
+    # level (the spectra of the "previous_level" operators, equal to the "level_0" ones to round-off,
+    # are skipped: those of the 4480-DOF dense level 1 take about two minutes). A 128 x 32 plate
+    # with a stiff disc as well.
     big = lambda: block((128, 64), horizon=2.015)  # noqa: E731
-    out.append(Case("6 levels 128x64 direct", "levels", big, levels=6))
-    out.append(Case("6 levels 128x64 level", "levels", big, levels=6, route="level", spectra=False))
+    out.append(Case("6 levels 128x64 level_0", "levels", big, levels=6))
+    out.append(Case("6 levels 128x64 previous_level", "levels", big, levels=6, schur_from="previous_level",
+                    spectra=False))
     big_inclusion = lambda: block((128, 32), horizon=2.015, laws=bb(1e6), region=lambda p: np.sum(  # noqa: E731
         (p - [0.5, 0.125]) ** 2, axis=1) <= 0.1**2)
-    out.append(Case("6 levels 128x32 inclusion 1e6 direct", "levels", big_inclusion, levels=6,
+    out.append(Case("6 levels 128x32 inclusion 1e6 level_0", "levels", big_inclusion, levels=6,
                     expect="correct-or-warned"))
-    out.append(Case("6 levels 128x32 inclusion 1e6 level", "levels", big_inclusion, levels=6, route="level",
-                    expect="correct-or-warned"))
+    out.append(Case("6 levels 128x32 inclusion 1e6 previous_level", "levels", big_inclusion, levels=6,
+                    schur_from="previous_level", expect="correct-or-warned"))
     return out
 
 

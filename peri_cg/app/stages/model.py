@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 
 import numpy as np
 
@@ -70,6 +71,21 @@ def level_sizes(scene, plan, model: Model, labels: np.ndarray | None = None) -> 
     return [len(nodes) for nodes, _ in selected]
 
 
+def scene_method(scene):
+    """(the scene's coarsening method, its deprecation warnings): each warning one line naming the
+    file, the old key and the new key and value (e.g. coarsening.route -> schur_from)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DeprecationWarning)
+        method = from_scene(scene.section("coarsening"))
+    notes = []
+    for warning in caught:
+        if issubclass(warning.category, DeprecationWarning):
+            notes.append(f"{scene.source}: {warning.message}")
+        else:  # not ours to turn into report warnings: passed on as they came
+            warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
+    return method, notes
+
+
 def nodal_masses(model: Model) -> np.ndarray:
     """Level-0 nodal masses rho V, from which the hierarchy aggregates those of every level."""
     from peri_cg.model.assembly import node_constants
@@ -86,7 +102,9 @@ def run_model(context: Context) -> None:
     model = context.model = build(scene, bonds=not distributed)
     context.keep = keep_nodes(scene, plan, model)
     check_outputs(scene, plan, model)
-    context.method = from_scene(scene.section("coarsening"))
+    context.method, deprecated = scene_method(scene)
+    for text in deprecated:
+        context.warn(text)
     if plan.route_note:
         context.notes.append(plan.route_note)
     if distributed:
@@ -178,7 +196,8 @@ def cached_operators(context: Context) -> str | None:
     return None
 
 
-MODEL = Stage("model", run_model, provides=("model", "keep", "key"), writes=("model", "estimates", "parallel"))
+MODEL = Stage("model", run_model, provides=("model", "keep", "key"),
+              writes=("model", "estimates", "parallel", "warnings"))
 ASSEMBLE = Stage("assemble", run_assemble, needs=("model",), provides=("K0",), reuse=lambda context: (
     context.reused if not context.method.needs_parts else cached_operators(context)))
 COARSEN = Stage("coarsen", run_coarsen, needs=("model", "keep"), provides=("hierarchy",), writes=("counts", "coarsening"),
