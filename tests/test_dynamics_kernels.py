@@ -13,6 +13,7 @@ from peri_cg.dynamics import kernels as kr
 from peri_cg.dynamics import loads as ld
 from peri_cg.dynamics.study import trajectory_error
 from peri_cg.dynamics.systems import LinearSystem, free_system
+from peri_cg.linalg.blocks import dense
 
 pytestmark = pytest.mark.petsc
 EXACT = 1e-11
@@ -109,7 +110,7 @@ def test_static_limit_is_the_static_coarse_model(case, m):
 
     order = np.concatenate([s.coarse, s.floating])
     K_fine, M_fine = system.stiffness_dense()[np.ix_(order, order)], np.diag(system.M[order])
-    w_min2 = la.eigvalsh(kr._dense(s.K_ff), np.diag(s.M_f))[0]
+    w_min2 = la.eigvalsh(dense(s.K_ff), np.diag(s.M_f))[0]
     for omega2 in (0.3 * w_min2, 3e-5 * w_min2):
         fine = schur(K_fine - omega2 * M_fine, s.n_c)
         coarse = schur(reduced.K - omega2 * reduced.mass_matrix(), s.n_c)

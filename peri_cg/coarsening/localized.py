@@ -209,8 +209,7 @@ class Builder:
         self.free = np.flatnonzero(is_free)
         self.HP0 = sp.csr_matrix(parts.H @ P0)
         for A in (self.K, self.HP0, parts.H):  # no duplicate entries: `gather_rows` writes each once
-            if sp.issparse(A):
-                A.sum_duplicates()
+            A.sum_duplicates()
         self._position = np.full(K.shape[0], -1, dtype=np.int64)  # scratch of `_block`, all -1 between uses
         self.seconds = 0.0
         self.factors = PatchFactors()

@@ -27,11 +27,11 @@ import dataclasses
 import numpy as np
 import scipy.linalg as la
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from peri_cg.dynamics.loads import Initial, Load
 from peri_cg.dynamics.systems import LinearSystem
 from peri_cg.errors import InputError
+from peri_cg.linalg.blocks import lu_solver
 
 
 class StepTooLarge(InputError):
@@ -56,14 +56,6 @@ class History:
         stored = self.energy.get("kinetic", 0.0) + self.energy.get("strain", self.energy.get("stored", 0.0))
         b = self.balance()
         return float(np.max(np.abs(b - b[0])) / max(np.max(np.abs(stored)), np.finfo(float).tiny))
-
-
-def _factor(A):
-    """A solver for a fixed matrix: sparse LU or dense LU."""
-    if sp.issparse(A):
-        return spla.splu(sp.csc_matrix(A)).solve
-    lu = la.lu_factor(np.asarray(A))
-    return lambda b: la.lu_solve(lu, b)
 
 
 class CentralDifference:
@@ -93,9 +85,9 @@ class CentralDifference:
             inverse = la.inv(system.mass_matrix())
             solve = lambda b: inverse @ b  # noqa: E731
         else:
-            solve = _factor(system.mass_matrix() + (0.5 * dt * system.C if damped else 0.0))
+            solve = lu_solver(system.mass_matrix() + (0.5 * dt * system.C if damped else 0.0))
         f = load(0.0)
-        mass_solve = solve if not damped else _factor(system.mass_matrix())
+        mass_solve = solve if not damped else lu_solver(system.mass_matrix())
         a0 = mass_solve(f - K @ u - (system.C @ v if damped else 0.0))
         previous = u - dt * v + 0.5 * dt * dt * a0
         observed = [system.observe(u)]
@@ -144,10 +136,10 @@ class Newmark:
         dt, b, g, K = self.dt, self.beta, self.gamma, system.K
         M = sp.diags(system.M) if system.lumped else system.mass_matrix()
         C = 0.0 if system.C is None else system.C
-        solve = _factor(M + g * dt * C + b * dt * dt * K)
+        solve = lu_solver(M + g * dt * C + b * dt * dt * K)
         u, v = initial.state(system.n)
         f = load(0.0)
-        a = _factor(M)(f - K @ u - (C @ v if system.C is not None else 0.0))
+        a = lu_solver(M)(f - K @ u - (C @ v if system.C is not None else 0.0))
         observed = [system.observe(u)]
         e = {name: np.zeros(steps) for name in ("kinetic", "strain", "work")} if energies else {}
         work = 0.0
@@ -187,7 +179,7 @@ class ThetaScheme:
         if th == 0.0 and system.lumped:
             solve = lambda b: b * dt / system.M  # noqa: E731
         else:
-            solve = _factor(M / dt + th * K)
+            solve = lu_solver(M / dt + th * K)
         u, _ = initial.state(system.n)
         f = load(0.0)
         observed = [system.observe(u)]

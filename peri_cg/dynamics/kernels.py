@@ -49,10 +49,7 @@ import scipy.sparse as sp
 from peri_cg.dynamics import spectra
 from peri_cg.dynamics.systems import DENSE_LIMIT, LinearSystem
 from peri_cg.errors import InputError
-
-
-def _dense(A) -> np.ndarray:
-    return A.toarray() if sp.issparse(A) else np.asarray(A)
+from peri_cg.linalg.blocks import dense
 
 
 @dataclasses.dataclass(eq=False)
@@ -131,7 +128,7 @@ def modes(s: Split, k: int | None = None, method: str | None = None) -> tuple[np
     method = method or ("dense" if n_f <= DENSE_LIMIT or k == n_f else "slepc")
     if method == "slepc":
         return spectra.lowest_modes(s.K_ff, s.M_f, k)
-    return la.eigh(_dense(s.K_ff), np.diag(s.M_f), subset_by_index=[0, k - 1])
+    return la.eigh(dense(s.K_ff), np.diag(s.M_f), subset_by_index=[0, k - 1])
 
 
 @dataclasses.dataclass(eq=False)

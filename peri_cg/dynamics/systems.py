@@ -20,9 +20,9 @@ import dataclasses
 
 import numpy as np
 import scipy.linalg as la
-import scipy.sparse as sp
 
 from peri_cg.dynamics import spectra
+from peri_cg.linalg.blocks import dense, principal_block
 
 DENSE_LIMIT = 2500
 
@@ -52,7 +52,7 @@ class LinearSystem:
         return self.M * x if self.lumped else self.M @ x
 
     def stiffness_dense(self) -> np.ndarray:
-        return self.K.toarray() if sp.issparse(self.K) else np.asarray(self.K)
+        return dense(self.K)
 
     def observe(self, y: np.ndarray) -> np.ndarray:
         return y if self.observed is None else y[self.observed]
@@ -79,5 +79,5 @@ class LinearSystem:
 def free_system(K, M: np.ndarray, constrained, label: str = "level 0") -> tuple[LinearSystem, np.ndarray]:
     """The system on the DOFs not in `constrained` (held at zero), and those free DOF indices."""
     free = np.setdiff1d(np.arange(K.shape[0]), np.asarray(constrained, dtype=int))
-    K_free = K[free][:, free] if sp.issparse(K) else np.asarray(K)[np.ix_(free, free)]
+    K_free = principal_block(K, free)
     return LinearSystem(np.asarray(M, float)[free], K_free, label=label), free

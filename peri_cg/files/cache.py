@@ -72,6 +72,7 @@ import scipy.sparse as sp
 from peri_cg.model.body import Body
 from peri_cg.coarsening.hierarchy import Hierarchy, Level
 from peri_cg.coarsening.methods import METHODS
+from peri_cg.linalg.blocks import from_arrays, to_arrays
 from peri_cg.errors import InputError, PeriCGError
 
 log = logging.getLogger(__name__)
@@ -309,20 +310,12 @@ def load_hierarchy(path, key: str, body: Body, dof: int | None = None, levels: i
 
 
 def operator_arrays(operator) -> dict:
-    """A level operator's storage as named arrays: CSR parts for sparse, one array for dense."""
-    K = operator.array
-    if sp.issparse(K):
-        K = sp.csr_matrix(K)
-        return {"K_data": K.data, "K_indices": K.indices, "K_indptr": K.indptr,
-                "K_shape": np.asarray(K.shape, dtype=np.int64)}
-    return {"K": np.asarray(K)}
+    """A level operator's storage as named arrays (linalg.blocks.to_arrays)."""
+    return to_arrays(operator.array)
 
 
 def _operator(arrays: dict, p: str):
-    if p + "K_data" in arrays:
-        return sp.csr_matrix((arrays[p + "K_data"], arrays[p + "K_indices"], arrays[p + "K_indptr"]),
-                             shape=tuple(int(s) for s in arrays[p + "K_shape"]))
-    return arrays.get(p + "K")
+    return from_arrays(arrays, p)
 
 
 def _level(arrays: dict, m: int) -> Level:

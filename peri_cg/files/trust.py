@@ -29,6 +29,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.lib import format as npy_format
 
+from peri_cg.linalg.blocks import storage_problem
+
 # A probe whose relative residual exceeds this rejects the level (round-off is near 1e-12).
 PROBE_TOLERANCE = 1e-7
 
@@ -96,12 +98,11 @@ def check_contents(levels, dof: int | None) -> str | None:
         if dof is not None and lev.dof != dof:
             return f"level {lev.index} has {lev.dof} DOFs per node, the model {dof}"
         if lev.operator is not None:
-            K = lev.operator.array
-            data = K.data if sp.issparse(K) else np.asarray(K)
-            if not np.all(np.isfinite(data)):
+            problem = storage_problem(lev.operator.array)
+            if problem == "not finite":
                 return f"level {lev.index}'s operator is not finite"
-            if sp.issparse(K) and (K.indices.size and (K.indices.min() < 0 or K.indices.max() >= K.shape[1])):
-                return f"level {lev.index}'s sparse operator has column indices out of range"
+            if problem:
+                return f"level {lev.index}'s sparse operator has {problem}"
         bound = lev.stats.get("error_bound") if lev.stats else None
         if bound is not None and not (np.isfinite(bound) and bound >= 0):
             return f"level {lev.index}'s error_bound {bound} is not finite and >= 0"
@@ -134,7 +135,7 @@ def probe(hierarchy, K0, seed: int) -> str | None:
     rng = np.random.default_rng(seed)
     level0 = hierarchy.levels[0]
     K = level0.operator.array if level0.operator is not None else None
-    if K is None or not sp.issparse(K) or csr_digest(K).digest() != csr_digest(K0).digest():
+    if K is None or csr_digest(sp.csr_matrix(K)).digest() != csr_digest(K0).digest():
         return "level 0's operator is not the model's K^0"
     exact = hierarchy.method.name == "exact"
     for lev in hierarchy.levels[1:]:
