@@ -100,3 +100,35 @@ def test_no_import_cycles_between_modules():
 def test_no_module_over_400_lines():
     long = {str(p.relative_to(ROOT)): n for _, p in modules() if (n := len(p.read_text().splitlines())) > 400}
     assert not long, long
+
+
+def type_tests(path: pathlib.Path) -> list[str]:
+    """The places in a module that ask which storage a matrix has: sp.issparse(...), isinstance
+    against a level-operator class, or a comparison with an operator's `kind`."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call):
+            name = node.func.attr if isinstance(node.func, ast.Attribute) else getattr(node.func, "id", "")
+            classes = ast.unparse(node.args[1]) if name == "isinstance" and len(node.args) == 2 else ""
+            if name == "issparse" or "Operator" in classes:
+                found.append(f"{path.relative_to(ROOT)}:{node.lineno}: {ast.unparse(node)}")
+        elif isinstance(node, ast.Compare) and isinstance(node.left, ast.Attribute) and node.left.attr == "kind":
+            found.append(f"{path.relative_to(ROOT)}:{node.lineno}: {ast.unparse(node)}")
+    return found
+
+
+def test_only_linalg_asks_which_storage_an_operator_has():
+    """docs/architecture.md: nothing outside linalg/ asks whether a matrix is sparse, dense or
+    distributed; each backend of the operator interface (linalg/operator_base.py) answers."""
+    found = [hit for module, path in modules() if layer(module) != "linalg" for hit in type_tests(path)]
+    assert not found, "\n".join(found)
+
+
+def test_the_galerkin_product_is_formed_in_linalg_only():
+    """P^T K P of a level (the transposed product of a prolongation with K P) is the operator
+    interface's `galerkin`; no module outside linalg/ forms it from PETSc's products."""
+    names = ("ptap", "PtAP", "transposeMatMult", "matMult")
+    found = [f"{path.relative_to(ROOT)}:{node.lineno}" for module, path in modules() if layer(module) != "linalg"
+             for node in ast.walk(ast.parse(path.read_text()))
+             if isinstance(node, ast.Attribute) and node.attr in names]
+    assert not found, found

@@ -208,9 +208,7 @@ def _estimates(runner, model) -> None:
 def _method(runner):
     import logging
 
-    from peri_cg.app.stages.model import scene_method
-
-    method, deprecated = scene_method(runner.scene)
+    method, deprecated = runner.plan.coarsening.method, runner.plan.coarsening.deprecated
     for text in deprecated:  # `check`: on stderr (a run also lists them in report.json's warnings)
         logging.getLogger("peri_cg.app.cli").warning("%s", text)
     return method

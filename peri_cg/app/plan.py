@@ -8,11 +8,48 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 
 from peri_cg.app.scene import Scene
 from peri_cg.app.stages.base import Remap, remapped
-from peri_cg.coarsening.methods import DEFAULT_METHOD, METHODS, entry, from_scene, scene_methods
+from peri_cg.coarsening.base import Coarsener
+from peri_cg.coarsening.methods import METHODS, Entry, from_scene, scene_methods
+from peri_cg.coarsening.selection import DEFAULT_FLOATING
 from peri_cg.errors import InputError
+
+
+@dataclasses.dataclass
+class CoarseningSpec:
+    """A scene's [coarsening] table, parsed and validated once (`coarsening_spec`, by `make_plan`):
+    every stage reads it from the plan, never the table again."""
+
+    levels: int
+    method: Coarsener       # built once, its options checked (InputError naming the field)
+    entry: Entry            # what the method can do (coarsening/methods.py)
+    keep: list              # the names of the regions kept on every level
+    floating: str           # the rule for pieces cut loose (coarsening/selection.py)
+    deprecated: list[str]   # one line per deprecated key (file, old key, new key and value)
+
+
+def coarsening_spec(scene: Scene) -> CoarseningSpec:
+    """The scene's coarsening, validated: the levels, the method with its options (types by the
+    scene schema, ranges by the method's constructor), the kept regions' names, the floating rule;
+    each deprecated key one warning line naming the file."""
+    table = scene.section("coarsening")
+    levels = table.get("levels", 0)
+    if levels < 0:
+        raise scene.error("coarsening.levels", f"must be >= 0, got {levels}")
+    with remapped(scene, (Remap(InputError, "coarsening"),)), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", DeprecationWarning)
+        method = from_scene(table)
+    deprecated = []
+    for warning in caught:
+        if issubclass(warning.category, DeprecationWarning):
+            deprecated.append(f"{scene.source}: {warning.message}")
+        else:  # not ours to turn into report warnings: passed on as they came
+            warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
+    return CoarseningSpec(levels, method, METHODS[method.name], list(table.get("keep", [])),
+                          table.get("floating", DEFAULT_FLOATING), deprecated)
 
 
 @dataclasses.dataclass
@@ -34,6 +71,7 @@ class Plan:
     dynamics: dict | None = None        # the [dynamics] settings (app/stages/dynamics.py read)
     route: str = "replicated"           # "distributed" or "replicated" (`route` below)
     route_note: str = ""                # why a run on several ranks takes the replicated route
+    coarsening: CoarseningSpec | None = None  # the parsed [coarsening] table (`coarsening_spec`)
 
     @property
     def steps(self) -> list:
@@ -48,12 +86,8 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
     """Which stages the scene's outputs need (checked against the coarsening levels), and the
     route of a run on `ranks` ranks."""
     outputs = scene.section("outputs")
-    coarsening = scene.section("coarsening")
-    levels = coarsening.get("levels", 0)
-    if levels < 0:
-        raise scene.error("coarsening.levels", f"must be >= 0, got {levels}")
-    with remapped(scene, (Remap(InputError, "coarsening"),)):  # the method's options, before anything runs
-        from_scene(coarsening)
+    spec = coarsening_spec(scene)  # the method and its options, before anything runs
+    levels = spec.levels
     invariance = bool(outputs.get("invariance", False)) or force_invariance
     solve_levels = outputs.get("solve_levels", list(range(levels + 1)) if invariance else [])
     for j, m in enumerate(solve_levels):
@@ -89,12 +123,11 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
         stability, warn_only = True, stability.get("warn_only", False)
     else:
         stability, warn_only = bool(stability), False
-    method = coarsening.get("method", DEFAULT_METHOD)
-    if stability and levels > 0 and not entry(method).stored:
+    if stability and levels > 0 and not spec.entry.stored:
         stored = " or ".join(repr(name) for name in scene_methods() if METHODS[name].stored)
         raise scene.error("outputs.stability", f"the spectra need stored levels (shift and invert factors K^m), and the "
-                                               f"{method} method's levels are matrix-free; use method {stored} for the "
-                                               f"spectra, or drop outputs.stability")
+                                               f"{spec.method.name} method's levels are matrix-free; use method {stored} "
+                                               f"for the spectra, or drop outputs.stability")
     operators = set(solve) | (set(range(levels + 1)) if figure is not None or stability else set())
     if refine is not None:
         operators |= {0, refine["level"]}
@@ -108,6 +141,7 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
                 bool(outputs.get("hierarchy_file", False)),
                 out_dir or outputs.get("dir", os.path.join("out", scene.name)), stability, warn_only,
                 bool(outputs.get("error_vs_runtime", False)) and dynamics is None, dynamics)
+    plan.coarsening = spec
     plan.route, plan.route_note = route(scene, plan, ranks)
     return plan
 
@@ -138,10 +172,9 @@ def route(scene: Scene, plan: Plan, ranks: int) -> tuple[str, str]:
 
 def blockers(scene: Scene, plan: Plan) -> list[str]:
     """What of a scene the distributed route does not run (each with its field), in scene order."""
-    coarsening = scene.section("coarsening")
-    method = coarsening.get("method", DEFAULT_METHOD)
+    method = plan.coarsening.method.name
     out = []
-    if plan.levels > 0 and not entry(method).distributed:
+    if plan.levels > 0 and not plan.coarsening.entry.distributed:
         distributed = sorted(name for name in scene_methods() if METHODS[name].distributed)
         out.append(f"coarsening.method = {method!r} builds every level on each rank (the distributed route coarsens "
                    f"with method {' or '.join(repr(name) for name in distributed)})")

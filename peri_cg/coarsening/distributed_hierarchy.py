@@ -20,7 +20,7 @@ from peri_cg.coarsening.hierarchy import Hierarchy, Level, check_levels
 from peri_cg.coarsening.layout import Distributed, release_freed_memory
 from peri_cg.coarsening.localized import DEFAULT_RADIUS, Localized
 from peri_cg.coarsening.methods import entry_of
-from peri_cg.coarsening.selection import level_nodes
+from peri_cg.coarsening.selection import DEFAULT_FLOATING, level_nodes
 from peri_cg.errors import InputError
 from peri_cg.linalg.operator import PetscOperator
 from peri_cg.model import partition
@@ -68,7 +68,7 @@ def level0(disc: Discretization, comm, local: partition.LocalModel | None = None
 
 
 def hierarchy_on(disc: Discretization, K0, labels: np.ndarray, comm, levels: int, keep=(),
-                 method: Coarsener | None = None, floating: str = "keep", build=None,
+                 method: Coarsener | None = None, floating: str = DEFAULT_FLOATING, build=None,
                  mass: np.ndarray | None = None) -> DistributedHierarchy:
     """The distributed hierarchy over an assembled K^0 (`level0`) with `method` (default: the
     localized method): node sets and volumes of every level (each rank deciding its owned nodes,
@@ -95,7 +95,7 @@ def hierarchy_on(disc: Discretization, K0, labels: np.ndarray, comm, levels: int
 
 
 def coarsen_distributed(disc: Discretization, comm, levels: int, keep: Sequence[int] | np.ndarray = (),
-                        radius: int = DEFAULT_RADIUS, group: int | None = None, floating: str = "keep",
+                        radius: int = DEFAULT_RADIUS, group: int | None = None, floating: str = DEFAULT_FLOATING,
                         certify: bool = True, build=None, mass: np.ndarray | None = None,
                         tolerance: float | None = None) -> DistributedHierarchy:
     """A distributed localized hierarchy of `levels` coarse levels (every level from level 0), at

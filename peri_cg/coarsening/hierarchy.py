@@ -4,7 +4,7 @@ Level 0 is the finest. `coarsen` chooses the node sets and volumes of every leve
 (coarsening/selection.py) and hands the building of each level's operator to a coarsening method
 (coarsening/methods.py): the `Hierarchy` decides only which levels exist and when each is built
 (``hierarchy[m]`` builds level m on first use, so a study that solves only on level 3 with the
-exact "direct" route factors K^0 once). Transfers between levels, refinement of a coarse solution
+exact method with schur_from = "level_0" factors K^0 once). Transfers between levels, refinement of a coarse solution
 and masses are asked of the method's transfer objects (coarsening/base.py).
 
     C^m(x, q) = -K^m_xq / (V^m_x V^m_q)   (3x3, 2x2 or 1x1 block: the coarsened micromodulus)
@@ -26,7 +26,7 @@ import scipy.sparse as sp
 from peri_cg.coarsening.base import Coarsener
 from peri_cg.coarsening.layout import Replicated
 from peri_cg.coarsening.methods import make
-from peri_cg.coarsening.selection import Selection, level_nodes
+from peri_cg.coarsening.selection import DEFAULT_FLOATING, Selection, level_nodes
 from peri_cg.errors import InputError
 from peri_cg.linalg.operator import LevelOperator, SparseOperator, as_operator
 from peri_cg.model import pieces
@@ -297,13 +297,13 @@ def check_levels(levels) -> None:
 
 
 def coarsen(body: Body, K0, dof: int, levels: int, keep: Sequence[int] | np.ndarray = (),
-            method: str | Coarsener = "exact", build: Sequence[int] | None = None, floating: str = "keep",
+            method: str | Coarsener = "exact", build: Sequence[int] | None = None, floating: str = DEFAULT_FLOATING,
             comm=None, mass: np.ndarray | None = None, parts=None, **options) -> Hierarchy:
     """Levels 0..`levels` from the level-0 stiffness K0 (scipy sparse, as assembled).
 
     Node sets and volumes are chosen for every level (pieces cut loose by cracks are handled by
     the `floating` rule, see `selection.level_nodes`); `method` is a registered name (options
-    such as ``route="level"`` for "exact" go in `options`) or a `Coarsener`; operators are built
+    such as ``schur_from="previous_level"`` for "exact" go in `options`) or a `Coarsener`; operators are built
     for the levels in `build` (default: all) and for any other level when first accessed. `mass`:
     the level-0 nodal masses, for `Hierarchy.mass`; `parts`: K0 as rank-one parts
     (`model.assembly.stiffness_parts`), which the localized method needs.

@@ -1,7 +1,7 @@
 """Localized coarsening: sparse, SPD levels with exact rigid-body modes and a certified error bound.
 
-Level m is the Galerkin product K^m = P^T K^0 P of the level-0 stiffness (route "direct", as the
-exact method's default) with P = [I; X] (rows of the retained DOFs c: the identity; rows of the
+Level m is the Galerkin product K^m = P^T K^0 P of the level-0 stiffness (every level from level
+0, as the exact method's default) with P = [I; X] (rows of the retained DOFs c: the identity; rows of the
 excluded DOFs f: X), X a localized approximation of the exact X* = -K_ff^-1 K_fc:
 
     X = X_0 + sum_G Q_G,   Q_G = -(K_ff on the patch of G)^-1 (K_G P_0)_f   (zero outside the patch)
@@ -29,7 +29,8 @@ on the safe side: ||R||_2 <= sqrt(||R||_1 ||R||_inf) (and <= ||R||_F); a Krylov-
 Ritz value of K^m, which lies below lambda_max(K^m); and lambda_min(K_ff) >= sigma, proved
 by the inertia of K_ff - sigma I (no negative pivot in one MUMPS LDL^T factorization, sigma from a
 shift-and-invert estimate). Both eigenvalues come from the routines (linalg/bounds.py) that the
-distributed levels use, so the bound is the same on either route and any rank count.
+operator interface calls on either layout (coarsening/layout.py), so the bound is the same on one
+process and on any rank count.
 `transfer_bound` = ||R||_2 / lambda_min(K_ff) bounds ||D||_2 (the error of refined displacements
 per unit coarse displacement).
 

@@ -124,10 +124,11 @@ class Selection:
 
 
 FLOATING = ("keep", "refuse")
+DEFAULT_FLOATING = "keep"
 
 
 def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), labels: np.ndarray | None = None,
-                dof: int | None = None, floating: str = "keep",
+                dof: int | None = None, floating: str = DEFAULT_FLOATING,
                 selection: Selection | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """(nodes, volumes) of levels 0..`levels`: the node selection alone, no operator, by the rules
     of `selection` (default: `Selection(body)`, on this process; a DistributedSelection decides

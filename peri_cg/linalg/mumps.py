@@ -9,7 +9,7 @@ the SPD flag, MUMPS SYM=2): half the flops of LU. MUMPS then returns only the lo
 the Schur complement (ICNTL(19) = 2; the other half of its buffer is not written), so exactly that
 triangle is read and mirrored; with LU (ICNTL(19) = 3, full matrix) the same triangle is read. (In
 PETSc 3.18 the Cholesky variant gave a wrong Schur complement on 2 ranks; it is never run on more
-than one.) Both routes are checked against an independent dense computation in
+than one.) Both settings of the exact method's schur_from are checked against an independent dense computation in
 tests/test_coarsen.py; docs/performance.md ("Coarsening") has the measurements behind the choices.
 
 MUMPS's null-pivot detection (ICNTL(24)) is switched on: a singular K_ff (a piece of the body
@@ -31,7 +31,7 @@ from peri_cg.linalg.dense import SINGULAR_CAUSE
 
 log = logging.getLogger(__name__)
 _LIB = None
-# Figures of the latest mumps_schur call, for benchmarks and diagnostics (scripts/bench_coarsen.py):
+# Figures of the latest mumps_schur call, for benchmarks and diagnostics (benchmarks/bench_coarsen.py):
 # seconds of the whole call, of the MUMPS analysis + factorization ("factor") and of the copy out
 # of the Schur block ("copy"); MUMPS's operation count RINFOG(3) ("flops") and INFOG(29) entries.
 last_stats: dict = {}

@@ -134,7 +134,7 @@ def _shift_and_invert(eps, nev: int, shift: float, solver: str) -> None:
     # The rigid motions are a cluster of up to 6 (per piece) numerically equal eigenvalues of
     # the shift-inverted operator; at tol 1e-10 Krylov-Schur found only 5 of the 6 on a coarse
     # level of a 3D block (a stiff ball, contrast 1e6), which could hide a mechanism. 1e-12 found
-    # all of them there and on every case of scripts/stress_suite.py.
+    # all of them there and on every case of benchmarks/stress_suite.py.
     eps.setDimensions(nev=nev, ncv=max(3 * nev + 16, 32))
     eps.setTolerances(tol=1e-12, max_it=2000)
     eps.setWhichEigenpairs(SLEPc.EPS.Which.TARGET_REAL)

@@ -1,6 +1,6 @@
 """The cost model of docs/scaling.md: stage costs fitted as c N^p, and scaled to a cluster.
 
-Used by scripts/scaling.py (the replicated route) and scripts/distributed_scaling.py (the
+Used by benchmarks/scaling.py (the replicated route) and benchmarks/distributed_scaling.py (the
 distributed one). A record is one worker's JSON: ``dofs``, and per stage ``seconds`` and
 ``own_mb`` (per rank, the largest over the ranks).
 

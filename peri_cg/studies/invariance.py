@@ -1,7 +1,7 @@
 """Invariance across levels: solve the same problem on every level and measure it against level 0.
 
-`run_levels` coarsens a body and solves on every level (what `scripts/composite_bar_crack.py` and
-`scripts/verify_invariance.py` call); `compare` turns the solutions into one `LevelResult` a
+`run_levels` coarsens a body and solves on every level (what `benchmarks/composite_bar_crack.py` and
+`benchmarks/verify_invariance.py` call); `compare` turns the solutions into one `LevelResult` a
 level, with its size, build and solve seconds, the forces of every boundary condition and the
 differences to level 0 (u^m on level m's nodes, u^0 on all level-0 nodes, F_c the force of
 condition c, "ref" the reference condition, usually the pulled end):

@@ -150,7 +150,7 @@ def markdown(data: dict) -> str:
     """The tables A-D of docs/stability.md from run()'s data."""
     levels = " | ".join(f"L{m}" for m in range(LEVELS + 1))
     coarse = " | ".join(f"L{m}" for m in range(1, LEVELS + 1))
-    lines = ["Command: `.venv/bin/python scripts/roundoff_study.py` (also run by the stress suite). "
+    lines = ["Command: `.venv/bin/python benchmarks/roundoff_study.py` (also run by the stress suite). "
              f"Plate {N} x {N}, h = {H}, δ = 3.015 h; solve = peri_cg.solvers.problem.solve as shipped (scaled "
              "dense solves, 1 refinement step) unless stated.", "",
              "**A. Invariance error against level 0** (what `compare` / the pipeline's invariance stage sees):", "",

@@ -122,7 +122,7 @@ class Context:
     disc, local, pieces  the distributed route's Discretization, this rank's local model (until
                 the assemble stage) and the piece of every node (app/stages/distributed.py)
     parts       K0 in rank-one parts, when the coarsening method needs them (localized)
-    method      the coarsening method of the scene (coarsening.methods.from_scene)
+    method      the coarsening method of the scene (plan.coarsening.method, parsed once by app/plan.py)
     hierarchy   the coarsening hierarchy (loaded or built)
     solutions   level -> problem.Solution, filled by the solve stages
     refined     level-0 displacements reconstructed in the refine region (NaN elsewhere)

@@ -51,6 +51,5 @@ def run_coarsen(context: Context, masses: np.ndarray) -> None:
     from peri_cg.coarsening.distributed_hierarchy import hierarchy_on
 
     method = context.method  # the scene's, its options checked; plan.route: its entry is distributed
-    floating = context.scene.section("coarsening").get("floating", "keep")
     context.hierarchy = hierarchy_on(context.disc, context.K0, context.pieces, context.comm, context.plan.levels,
-                                     context.keep, method, floating, build=[], mass=masses)
+                                     context.keep, method, context.plan.coarsening.floating, build=[], mass=masses)

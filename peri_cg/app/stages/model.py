@@ -8,14 +8,12 @@ from __future__ import annotations
 
 import logging
 import os
-import warnings
 
 import numpy as np
 
 from peri_cg.app.scene import Model, build, resolve_region
 from peri_cg.app.stages import distributed as distributed_route
 from peri_cg.app.stages.base import Context, Remap, Stage, remapped
-from peri_cg.coarsening.methods import from_scene
 from peri_cg.errors import InputError, SingularBlock
 
 log = logging.getLogger(__name__)
@@ -29,7 +27,7 @@ def keep_nodes(scene, plan, model: Model) -> np.ndarray:
     from peri_cg.model.body import nearest_node
 
     keep = [model.problem.nodes_to_keep()] if model.problem.conditions else []
-    for j, name in enumerate(scene.section("coarsening").get("keep", [])):
+    for j, name in enumerate(plan.coarsening.keep):
         if not isinstance(name, str) or name not in model.regions:
             raise scene.error(f"coarsening.keep[{j}]", f"no region named {name!r}; defined regions: "
                                                        f"{sorted(model.regions)}")
@@ -65,25 +63,10 @@ def level_sizes(scene, plan, model: Model, labels: np.ndarray | None = None) -> 
 
     if labels is None:
         labels = components(model.body.n_nodes, model.bonds)[1]
-    floating = scene.section("coarsening").get("floating", "keep")
     with remapped(scene, SELECTION_ERRORS):
-        selected = level_nodes(model.body, plan.levels, keep_nodes(scene, plan, model), labels, model.dof, floating)
+        selected = level_nodes(model.body, plan.levels, keep_nodes(scene, plan, model), labels, model.dof,
+                               plan.coarsening.floating)
     return [len(nodes) for nodes, _ in selected]
-
-
-def scene_method(scene):
-    """(the scene's coarsening method, its deprecation warnings): each warning one line naming the
-    file, the old key and the new key and value (e.g. coarsening.route -> schur_from)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", DeprecationWarning)
-        method = from_scene(scene.section("coarsening"))
-    notes = []
-    for warning in caught:
-        if issubclass(warning.category, DeprecationWarning):
-            notes.append(f"{scene.source}: {warning.message}")
-        else:  # not ours to turn into report warnings: passed on as they came
-            warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
-    return method, notes
 
 
 def nodal_masses(model: Model) -> np.ndarray:
@@ -102,8 +85,8 @@ def run_model(context: Context) -> None:
     model = context.model = build(scene, bonds=not distributed)
     context.keep = keep_nodes(scene, plan, model)
     check_outputs(scene, plan, model)
-    context.method, deprecated = scene_method(scene)
-    for text in deprecated:
+    context.method = plan.coarsening.method
+    for text in plan.coarsening.deprecated:
         context.warn(text)
     if plan.route_note:
         context.notes.append(plan.route_note)
@@ -179,9 +162,8 @@ def run_coarsen(context: Context) -> None:
     if plan.route == "distributed":
         distributed_route.run_coarsen(context, nodal_masses(model))
     elif context.hierarchy is None:
-        table = context.scene.section("coarsening")
         context.hierarchy = coarsen(model.body, context.K0, model.dof, plan.levels, context.keep, context.method,
-                                    build=[], floating=table.get("floating", "keep"), comm=context.comm,
+                                    build=[], floating=plan.coarsening.floating, comm=context.comm,
                                     mass=nodal_masses(model), parts=context.parts)
     elif context.parts is not None:  # a cached hierarchy that builds more levels
         context.hierarchy.parts = context.parts
