@@ -65,6 +65,8 @@ class Coarsener:
     SCHEMA: ClassVar[dict[str, Any]] = {}
     # Option sets the contract tests (tests/test_methods.py) run this method with.
     EXAMPLES: ClassVar[list[dict]] = [{}]
+    # The counters of its work that a hierarchy keeps for the report (Hierarchy.counts), all zero.
+    COUNTERS: ClassVar[dict[str, int]] = {}
     # Whether build() needs K^0 in rank-one parts (Hierarchy.parts, model.assembly.stiffness_parts).
     needs_parts: ClassVar[bool] = False
 

@@ -40,6 +40,7 @@ class Exact(Coarsener):
     # `route` is schur_from's deprecated name (its old values), accepted and mapped by __init__.
     SCHEMA = {"schur_from": (str, False, SCHUR_FROM), "route": (str, False, tuple(OLD_NAMES))}
     EXAMPLES = [{"schur_from": "level_0"}, {"schur_from": "previous_level"}]
+    COUNTERS = {"schur_from_level0": 0, "schur_from_dense": 0, "solution_operators": 0, "factorizations": 0}
 
     def __init__(self, schur_from: str | None = None, route: str | None = None):
         if route is not None:

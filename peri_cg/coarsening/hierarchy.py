@@ -23,7 +23,7 @@ from typing import Sequence
 import numpy as np
 import scipy.sparse as sp
 
-from peri_cg.coarsening.base import Coarsener
+from peri_cg.coarsening.base import Coarsener, Transfer
 from peri_cg.coarsening.layout import Replicated
 from peri_cg.coarsening.methods import make
 from peri_cg.coarsening.selection import DEFAULT_FLOATING, Selection, level_nodes
@@ -58,7 +58,7 @@ class Level:
     seconds: float = 0.0
     pieces: np.ndarray | None = None
     stats: dict = dataclasses.field(default_factory=dict)
-    transfer: object = None
+    transfer: Transfer | None = None
     lumped_mass: np.ndarray | None = None  # (n_m,) nodal masses, filled by Hierarchy.mass
 
     def __post_init__(self):
@@ -139,8 +139,7 @@ class Hierarchy:
             labels = pieces.components(levels[0].operator, levels[0].dof)[1]
             for level in levels:
                 level.pieces = labels[level.nodes]
-        self.counts = {"schur_from_level0": 0, "schur_from_dense": 0, "solution_operators": 0,
-                       "factorizations": 0}
+        self.counts = dict(method.COUNTERS)  # what the method counts of its work on this hierarchy
 
     def __len__(self) -> int:
         return len(self.levels)
