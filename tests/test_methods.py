@@ -367,3 +367,13 @@ def test_a_new_sparse_method_registered_in_one_line_runs_distributed(monkeypatch
                 assert abs(A - B).max() <= 1e-12 * abs(B).max(), (case[0], m)
             check_symmetric_with_rigid_nullspace(spread)
             check_galerkin_identity(spread)
+
+
+def test_the_worked_examples_are_the_code_of_docs_architecture_md():
+    """docs/architecture.md shows these classes as they are: the same source, line for line."""
+    import inspect
+    import pathlib
+
+    doc = (pathlib.Path(__file__).resolve().parents[1] / "docs" / "architecture.md").read_text()
+    for cls in (NumpySchur, DenseTransfer, LinearGalerkin):
+        assert inspect.getsource(cls).rstrip() in doc, cls.__name__
