@@ -40,12 +40,11 @@ import peri_cg as pc  # noqa: E402
 from peri_cg import examples  # noqa: E402
 from peri_cg.app.environment import blas_kernel  # noqa: E402
 from peri_cg.coarsening import coarsen  # noqa: E402
+from peri_cg.coarsening.localized import Localized  # noqa: E402
 from peri_cg.coarsening.smoothed import Smoothed  # noqa: E402
 from peri_cg.model.assembly import rigid_body_modes, stiffness_parts  # noqa: E402
-from peri_cg.solvers.multigrid import (PreconditionerLocalized, krylov_solve, option_defaults,  # noqa: E402
-                                       solve_multigrid)
+from peri_cg.solvers.multigrid import krylov_solve, option_defaults, solve_multigrid  # noqa: E402
 from peri_cg.solvers.problem import solve  # noqa: E402
-from peri_cg.studies import bodies  # noqa: E402
 
 from _docs import write_section  # noqa: E402  (benchmarks/_docs.py)
 
@@ -64,13 +63,13 @@ def plate(n):
         L = body.points[:, 0].max()
         cut = [pc.SegmentCrack([0.3 * L, -1.0], [0.3 * L, 0.2 * L]), pc.SegmentCrack([0.6 * L, 0.1 * L], [0.8 * L, 0.15 * L])]
         return pc.cut(body, bonds, cut), "2 cracks", None
-    s = bodies.block((2 * n, n), h=1.0 / n, laws=bodies.bb(1e6), region=bodies.inclusion, crack=cracks)
+    s = examples.block((2 * n, n), h=1.0 / n, laws=examples.bb(1e6), region=examples.inclusion, crack=cracks)
     return f"plate 1e6 {2 * n}x{n}", s.body, s.bonds, s.materials, s.problem
 
 
 def block3d(n):
-    laws = {0: pc.LPS.from_youngs(bodies.E0, 0.25)}
-    s = bodies.block((2 * n, n, n), h=1.0 / n, laws=laws, horizon=2.015)
+    laws = {0: pc.LPS.from_youngs(examples.E0, 0.25)}
+    s = examples.block((2 * n, n, n), h=1.0 / n, laws=laws, horizon=2.015)
     return f"LPS block {2 * n}x{n}x{n}", s.body, s.bonds, s.materials, s.problem
 
 
@@ -140,7 +139,8 @@ def captured(fn):
 # 20k DOFs except the first of each dimension; in 3D level 2 only from 10k DOFs (below, it has too
 # few nodes to be a coarse level).
 def localized(radius, group=None):
-    return f"PCMG r={radius}{f' g={group}' if group else ''}", PreconditionerLocalized(radius=radius, group=group)
+    return (f"PCMG r={radius}{f' g={group}' if group else ''}",
+            Localized(radius=radius, group=group, certify=False))
 
 
 def smoothed(sweeps):

@@ -4,9 +4,10 @@
     (one worker: [mpiexec -n R] .venv/bin/python benchmarks/distributed_scaling.py --worker N OUT.json [-log_view])
 
 Issue 12, items 1-3 and the memory target: "2 ranks: peak memory per rank <= 0.6x the serial
-peak on the largest 2D case that fits". The route is coarsening/distributed.py end to end: no
-rank holds all of K^0, P or K^m; every rank holds the body's coordinates, volumes and ids. Body: a
-bond-based plate of 2n x n nodes (horizon 3.015 h), clamped left, pulled right; levels 1 and 2
+peak on the largest 2D case that fits". The route is the distributed layout end to end
+(coarsening/layout.py, coarsening/distributed_hierarchy.py): no rank holds all of K^0, P or
+K^m; every rank holds the body's coordinates, volumes and ids. Body: a bond-based plate of
+2n x n nodes (horizon 3.015 h), clamped left, pulled right; levels 1 and 2
 at radius 1, group 1 (the PCMG variant of docs/multigrid.md), no certificate. Stages, each timed
 and metered per rank (peri_cg/studies/footprint.py):
 
@@ -68,11 +69,14 @@ def worker(dim: int, n: int, out: str):
     from petsc4py import PETSc
 
     import peri_cg as pc
-    from peri_cg.coarsening.distributed import Discretization, release_freed_memory
-    from peri_cg.coarsening.distributed_hierarchy import DistributedLocalized, DistributedSmoothed, hierarchy_on
+    from peri_cg.coarsening.distributed_hierarchy import hierarchy_on
+    from peri_cg.coarsening.layout import release_freed_memory
+    from peri_cg.coarsening.localized import Localized
+    from peri_cg.coarsening.smoothed import Smoothed
     from peri_cg.linalg import petsc as pp
     from peri_cg.model import partition
-    from peri_cg.solvers.multigrid import krylov_solve, solve_multigrid_distributed
+    from peri_cg.model.discretization import Discretization
+    from peri_cg.solvers.multigrid import krylov_solve, solve_multigrid
     from peri_cg.solvers.problem import Displacement, Problem
     from peri_cg.solvers.systems import in_place_system
 
@@ -101,7 +105,7 @@ def worker(dim: int, n: int, out: str):
         del local
     with stage("selection"):
         hierarchy = hierarchy_on(disc, K0, labels, comm, levels[-1], problem.nodes_to_keep(),
-                                 DistributedLocalized(disc, radius=radius, group=group, certify=False), build=[])
+                                 Localized(radius=radius, group=group, certify=False), build=[])
     for m in levels:
         with stage(f"level {m}"):
             hierarchy[m]
@@ -117,7 +121,7 @@ def worker(dim: int, n: int, out: str):
                 ksp.getPC().setFactorSolverType("mumps")
                 ksp.setUp()
         with stage("solve MG"):
-            mg_solution, mg = solve_multigrid_distributed(hierarchy, problem, comm, levels=[0, levels[-1]])
+            mg_solution, mg = solve_multigrid(hierarchy, problem, comm, levels=[0, levels[-1]])
         with stage("solve GAMG"):
             gamg_solution, gamg = krylov_solve(finest, problem, comm, "gamg_", lambda ksp, A, owned: ksp.getPC().setType("gamg"))
         agree = float(np.abs(mg_solution.u - gamg_solution.u).max() / np.abs(gamg_solution.u).max())
@@ -126,10 +130,10 @@ def worker(dim: int, n: int, out: str):
         K0 = K0.duplicate(copy=True)  # the smoothed hierarchy's own (closing this one destroys K^0)
     coarse = SMOOTHED[dim]
     with stage("smoothed level"):
-        smoothed = hierarchy_on(disc, K0, labels, comm, coarse, problem.nodes_to_keep(), DistributedSmoothed(disc, 0),
+        smoothed = hierarchy_on(disc, K0, labels, comm, coarse, problem.nodes_to_keep(), Smoothed(0),
                                 build=[coarse])
     with smoothed, stage("solve MG smoothed"):
-        smoothed_solution, mg_smoothed = solve_multigrid_distributed(smoothed, problem, comm, levels=[0, coarse])
+        smoothed_solution, mg_smoothed = solve_multigrid(smoothed, problem, comm, levels=[0, coarse])
     agree = max(agree, float(np.abs(smoothed_solution.u - gamg_solution.u).max() / np.abs(gamg_solution.u).max()))
     if comm.getRank() == 0:
         from peri_cg.app.environment import blas_kernel

@@ -53,23 +53,24 @@ def worker(dim: int, n: int, out: str):
     from petsc4py import PETSc
 
     import peri_cg as pc
+    from peri_cg import examples
     from peri_cg.coarsening import coarsen
+    from peri_cg.coarsening.localized import Localized
     from peri_cg.linalg import petsc as pp
     from peri_cg.model.assembly import stiffness_matrix, stiffness_parts
-    from peri_cg.solvers.multigrid import PreconditionerLocalized, constrained_interpolation, distributed_interpolation
-    from peri_cg.solvers.multigrid import solve_multigrid
+    from peri_cg.solvers.multigrid import interpolation, solve_multigrid
     from peri_cg.solvers.systems import in_place_system
     from peri_cg.solvers.stability import level_spectrum
-    from peri_cg.studies import bodies
 
     comm = PETSc.COMM_WORLD
     stage = Stages(comm)
     base = comm.tompi4py().allreduce(status("VmRSS"), op=max_op())  # the interpreter, numpy, PETSc
     shape, horizon = ((2 * n, n), 3.015) if dim == 2 else ((2 * n, n, n), 2.015)
-    laws = {0: pc.BondBased(youngs_modulus=bodies.E0)} if dim == 2 else {0: pc.LPS.from_youngs(bodies.E0, 0.25)}
-    coarse, method = (2, PreconditionerLocalized(radius=1)) if dim == 2 else (1, PreconditionerLocalized(radius=1, group=2))
+    laws = {0: pc.BondBased(youngs_modulus=examples.E0)} if dim == 2 else {0: pc.LPS.from_youngs(examples.E0, 0.25)}
+    coarse, method = ((2, Localized(radius=1, certify=False)) if dim == 2 else
+                      (1, Localized(radius=1, group=2, certify=False)))
     with stage("bonds"):
-        setup = bodies.block(shape, h=1.0 / n, laws=laws, horizon=horizon)
+        setup = examples.block(shape, h=1.0 / n, laws=laws, horizon=horizon)
     body, bonds, problem = setup.body, setup.bonds, setup.problem
     with stage("K0 serial"):
         K0 = pc.stiffness(body, bonds, laws)
@@ -86,8 +87,8 @@ def worker(dim: int, n: int, out: str):
     f0, v0 = problem.constraints(level0)
     system = in_place_system(level0.operator, problem.load(level0), f0, v0, dim, comm, None)
     with pp.destroying(system.A, system.b, system.x) as (A0, _, _):
-        P = constrained_interpolation(h, problem, 0, coarse)
-        with pp.destroying(distributed_interpolation(P, dim, comm)) as Pm:
+        with pp.destroying(interpolation(h, problem, 0, coarse, comm)) as Pm:  # P~ of solvers/multigrid.py
+            nnz_P = int(Pm.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"])
             with stage("PtAP"):
                 Am = A0.ptap(Pm)
             with pp.destroying(Am):
@@ -104,7 +105,7 @@ def worker(dim: int, n: int, out: str):
         level_spectrum(level0, body.points, None, None, comm)
     if comm.getRank() == 0:
         record = {"dim": dim, "n": n, "ranks": comm.getSize(), "dofs": level0.n_dofs, "nnz0": level0.nonzeros,
-                  "nnz_m": levelm.nonzeros, "nnz_P": int(P.nnz), "iterations": stats["iterations"],
+                  "nnz_m": levelm.nonzeros, "nnz_P": nnz_P, "iterations": stats["iterations"],
                   "base_mb": base, "stages": stage.rows}
         with open(out, "w") as f:
             json.dump(record, f)

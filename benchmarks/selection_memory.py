@@ -39,10 +39,11 @@ def worker(n: int, out: str):
     from petsc4py import PETSc
 
     import peri_cg as pc
-    from peri_cg.coarsening.distributed import Discretization, release_freed_memory
     from peri_cg.coarsening.distributed_selection import DistributedSelection
+    from peri_cg.coarsening.layout import release_freed_memory
     from peri_cg.coarsening.selection import level_nodes
     from peri_cg.model import partition
+    from peri_cg.model.discretization import Discretization
     from peri_cg.studies.footprint import Stages
 
     comm = PETSc.COMM_WORLD
