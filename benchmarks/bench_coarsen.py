@@ -23,7 +23,8 @@ all of them alike. Measured at each size, in this one run:
     Timed: creating the AIJ matrix from scipy CSR + KSPSetUp (MUMPS analysis + numerical
     factorization). Twice: as PETSc does it by default (MUMPS SYM=2, LDL^T) and with the matrix
     flagged SPD (SYM=1); the faster of the two is the reference "chol".
-(b) peri_cg.coarsen.coarsen(body, K^0, 2, levels, route=...) for routes "direct" and "level":
+(b) peri_cg.coarsen.coarsen(body, K^0, 2, levels, schur_from=...) for "level_0" and "previous_level"
+    (the columns "direct" and "level", the option's old names):
     the build time of each level (Level.seconds). Level 1 is the same computation on both
     routes (MUMPS Schur complement of K^0); levels >= 2 come from K^0 again ("direct") or
     from the dense level below ("level", LAPACK).
@@ -68,6 +69,9 @@ from peri_cg import coarsening as cg  # noqa: E402
 from peri_cg.app.environment import environment, format_environment, machine  # noqa: E402
 from peri_cg.linalg import mumps  # noqa: E402
 
+
+# The table's column labels (the exact method's old option values) -> its schur_from values.
+SCHUR_FROM = {"direct": "level_0", "level": "previous_level"}
 
 def blas_report() -> list[str]:
     """What this process runs on (peri_cg.app.environment: versions, MPI, PETSc and every BLAS, the
@@ -172,17 +176,17 @@ def main() -> int:
         ndof = K.shape[0]
         print(f"== {n} x {n} nodes: {ndof} DOFs, {K.nnz} nonzeros; clamped K^0 {Kc.shape[0]} DOFs", flush=True)
         chol = {False: [], True: []}
-        builds = {route: [] for route in cg.ROUTES}
+        builds = {route: [] for route in SCHUR_FROM}
         level_dofs = None
         schur_stats = []
         for r in range(repeat):
             for spd in (False, True):
                 chol[spd].append(cholesky_once(Kc, spd))
-            for route in cg.ROUTES:
-                # The same as coarsen(body, K, 2, levels, route=route), with the levels built one by
+            for route in SCHUR_FROM:
+                # The same as coarsen(body, K, 2, levels, schur_from=...), with the levels built one by
                 # one so that MUMPS's figures of level 1 can be read in between.
                 t0 = time.perf_counter()
-                h = cg.coarsen(body, K, 2, args.levels, route=route, build=[])
+                h = cg.coarsen(body, K, 2, args.levels, schur_from=SCHUR_FROM[route], build=[])
                 for m in range(1, args.levels + 1):
                     h[m]
                     if m == 1:
@@ -200,7 +204,7 @@ def main() -> int:
         chol_sym2 = min(c[0] for c in chol[False])
         chol_spd = min(c[0] for c in chol[True])
         reference = min(chol_sym2, chol_spd)
-        best = {route: np.min(np.array(builds[route]), axis=0) for route in cg.ROUTES}
+        best = {route: np.min(np.array(builds[route]), axis=0) for route in SCHUR_FROM}
         level1_best = min(best["direct"][0], best["level"][0])
 
         s1 = min(schur_stats, key=lambda st: st["seconds"])  # MUMPS figures of the fastest level-1 build

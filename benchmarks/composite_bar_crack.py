@@ -21,7 +21,8 @@ parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.R
 parser.add_argument("--spacing", type=float, default=0.025)
 parser.add_argument("--levels", type=int, default=3)
 parser.add_argument("--contrast", type=float, default=10.0)
-parser.add_argument("--route", default="direct", choices=["direct", "level"])
+parser.add_argument("--schur-from", default="level_0", choices=["level_0", "previous_level"],
+                    help="the exact method's schur_from: every level condensed from level 0 or from the previous level")
 parser.add_argument("--out", default="out/composite_bar_crack")
 args, petsc_args = parser.parse_known_args()
 petsc4py.init([sys.argv[0]] + petsc_args)
@@ -42,10 +43,10 @@ def main():
     # x: a node next to the crack surface (right face, 2/3 up the crack), kept on every level.
     x_node = nearest_node(body.points, [study.crack.a[0] + 0.5 * args.spacing, 0.2])
     K0 = examples.level0_stiffness(study)
-    hierarchy, solutions = run_levels(body, K0, 2, study.problem, args.levels, keep=[x_node], route=args.route)
+    hierarchy, solutions = run_levels(body, K0, 2, study.problem, args.levels, keep=[x_node], schur_from=args.schur_from)
     results = compare(solutions, hierarchy, "right")
     text = (f"composite bar with a crack: {body.n_nodes} level-0 nodes, {study.bonds.n_bonds} bonds, "
-            f"contrast {args.contrast:g}, route '{args.route}', {PETSc.COMM_WORLD.getSize()} rank(s)\n"
+            f"contrast {args.contrast:g}, schur_from '{args.schur_from}', {PETSc.COMM_WORLD.getSize()} rank(s)\n"
             + hierarchy.summary() + "\n\n" + table(results, "right"))
     if rank0:
         print(text)

@@ -21,7 +21,8 @@ parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.R
 parser.add_argument("--spacing", type=float, default=0.025)
 parser.add_argument("--levels", type=int, default=3)
 parser.add_argument("--contrast", type=float, default=10.0)
-parser.add_argument("--route", default="direct", choices=["direct", "level"])
+parser.add_argument("--schur-from", default="level_0", choices=["level_0", "previous_level"],
+                    help="the exact method's schur_from: every level condensed from level 0 or from the previous level")
 parser.add_argument("--tolerance", type=float, default=1e-10)
 args, petsc_args = parser.parse_known_args()
 petsc4py.init([sys.argv[0]] + petsc_args)
@@ -38,7 +39,7 @@ def main() -> int:
     for pull in ("displacement", "force"):
         study = examples.composite_bar_crack(args.spacing, contrast=args.contrast, pull=pull)
         K0 = examples.level0_stiffness(study)
-        hierarchy, solutions = run_levels(study.body, K0, 2, study.problem, args.levels, route=args.route)
+        hierarchy, solutions = run_levels(study.body, K0, 2, study.problem, args.levels, schur_from=args.schur_from)
         results = compare(solutions, hierarchy, "right")
         worst_u = max(worst_u, max(r.max_rel_displacement_diff for r in results))
         worst_f = max(worst_f, max(r.rel_end_force_diff for r in results))
