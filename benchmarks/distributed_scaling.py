@@ -70,7 +70,7 @@ def worker(dim: int, n: int, out: str):
 
     import peri_cg as pc
     from peri_cg.coarsening.distributed_hierarchy import hierarchy_on
-    from peri_cg.coarsening.layout import release_freed_memory
+    from peri_cg.linalg.petsc import release_freed_memory
     from peri_cg.coarsening.localized import Localized
     from peri_cg.coarsening.smoothed import Smoothed
     from peri_cg.linalg import petsc as pp

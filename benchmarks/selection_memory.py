@@ -40,7 +40,7 @@ def worker(n: int, out: str):
 
     import peri_cg as pc
     from peri_cg.coarsening.distributed_selection import DistributedSelection
-    from peri_cg.coarsening.layout import release_freed_memory
+    from peri_cg.linalg.petsc import release_freed_memory
     from peri_cg.coarsening.selection import level_nodes
     from peri_cg.model import partition
     from peri_cg.model.discretization import Discretization

@@ -17,12 +17,13 @@ import numpy as np
 from peri_cg.coarsening.base import Coarsener
 from peri_cg.coarsening.distributed_selection import DistributedSelection
 from peri_cg.coarsening.hierarchy import Hierarchy, Level, check_levels
-from peri_cg.coarsening.layout import Distributed, release_freed_memory
+from peri_cg.coarsening.layout import Distributed
 from peri_cg.coarsening.localized import DEFAULT_RADIUS, Localized
 from peri_cg.coarsening.methods import entry_of
 from peri_cg.coarsening.selection import DEFAULT_FLOATING, level_nodes
 from peri_cg.errors import InputError
 from peri_cg.linalg.operator import PetscOperator
+from peri_cg.linalg.petsc import release_freed_memory
 from peri_cg.model import partition
 from peri_cg.model.discretization import Discretization
 

@@ -220,18 +220,3 @@ def retained_rows(nodes: np.ndarray, rows: np.ndarray, n_nodes: int, dof: int) -
     kept_nodes = np.flatnonzero(coarse_of[rows] >= 0)
     kept = (dof * kept_nodes[:, None] + np.arange(dof)).ravel()
     return kept, (dof * coarse_of[rows[kept_nodes]][:, None] + np.arange(dof)).ravel()
-
-
-def release_freed_memory() -> None:
-    """Give the heap memory freed by a level's build back to the system (glibc's malloc_trim): the
-    patch loop's many small arrays fragment the heap, and glibc would otherwise keep what they
-    freed (on a 147k-DOF plate, 580 MB of a rank's 1.1 GB after level 1), so that every later peak
-    would sit on top of it. A no-op where there is no glibc."""
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    try:
-        ctypes.CDLL(name).malloc_trim(0)
-    except (OSError, AttributeError, TypeError):
-        pass

@@ -36,7 +36,7 @@ def run_model(context: Context) -> None:
 
 def run_assemble(context: Context) -> None:
     """The owned rows of K^0 (a PETSc Mat across the ranks); the local model is dropped after."""
-    from peri_cg.coarsening.layout import release_freed_memory
+    from peri_cg.linalg.petsc import release_freed_memory
     from peri_cg.model import partition
 
     model = context.model
