@@ -25,7 +25,7 @@ import scipy.sparse as sp
 
 from peri_cg.coarsening.base import Coarsener, Transfer
 from peri_cg.coarsening.layout import Replicated
-from peri_cg.coarsening.methods import make
+from peri_cg.coarsening.methods import DEFAULT_METHOD, make
 from peri_cg.coarsening.selection import DEFAULT_FLOATING, Selection, level_nodes
 from peri_cg.errors import InputError
 from peri_cg.linalg.operator import LevelOperator, SparseOperator, as_operator
@@ -296,7 +296,7 @@ def check_levels(levels) -> None:
 
 
 def coarsen(body: Body, K0, dof: int, levels: int, keep: Sequence[int] | np.ndarray = (),
-            method: str | Coarsener = "exact", build: Sequence[int] | None = None, floating: str = DEFAULT_FLOATING,
+            method: str | Coarsener = DEFAULT_METHOD, build: Sequence[int] | None = None, floating: str = DEFAULT_FLOATING,
             comm=None, mass: np.ndarray | None = None, parts=None, **options) -> Hierarchy:
     """Levels 0..`levels` from the level-0 stiffness K0 (scipy sparse, as assembled).
 
