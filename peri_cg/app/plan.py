@@ -150,7 +150,7 @@ def route(scene: Scene, plan: Plan, ranks: int) -> tuple[str, str]:
     """(route, note) of a run on `ranks` ranks, from ``[parallel] route`` ("auto" by default):
 
     * "distributed": every rank builds only its part of the model (owned nodes and ghosts), the
-      rows of K^0 it owns and its share of every level (coarsening/distributed.py); no rank holds
+      rows of K^0 it owns and its share of every level (coarsening/layout.py); no rank holds
       all of K^0, of P or of K^m.
     * "replicated": every rank builds the whole model and K^0, and every level on COMM_SELF (the
       level-0 and coarse solves and the spectra are distributed).

@@ -56,15 +56,7 @@ def _certified_below(sigma: float, count_below) -> float:
     raise NumericalError("could not certify a positive smallest eigenvalue of K_ff: it is singular or nearly so")
 
 
-# --- the same bounds for distributed PETSc matrices (coarsening/distributed.py) ----------------
-
-def norm_upper_mat(R) -> float:
-    """`norm_upper` of a PETSc Mat: min(||R||_F, sqrt(||R||_1 ||R||_inf)), collective."""
-    from petsc4py import PETSc
-
-    N = PETSc.NormType
-    return float(min(R.norm(N.FROBENIUS), np.sqrt(R.norm(N.NORM_1) * R.norm(N.INFINITY))))
-
+# --- the same bounds for distributed PETSc matrices (linalg/petsc_operator.py) ----------------
 
 def eigensolver(A, B=None, largest: bool = True, nev: int = 1, prefix: str | None = None, tol: float = 1e-12):
     """A SLEPc EPS on A's communicator for the `nev` largest eigenvalues of symmetric A (Krylov-
