@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from test_scenes import base_scene, level3_scene, run_inprocess, stages
+from test_scenes import base_scene, level3_scene, levels, run_inprocess, stages
 
 pytestmark = [pytest.mark.petsc, pytest.mark.usefixtures("PETSc")]
 
@@ -348,3 +348,27 @@ def test_more_ranks_than_nodes_is_a_clear_error_on_the_distributed_route():
     with pytest.raises(SceneError, match=r"parallel.route: 200 ranks for a body of 128 nodes"):
         with remapped(scene, (Remap(InputError, "horizon"),)):
             route.run_model(context)
+
+
+# --- invariance of an approximate level: its own certified error, not round-off ---------------
+
+def test_an_approximate_level_is_judged_by_its_certified_error_not_called_round_off(tmp_path, monkeypatch):
+    """A localized level differs from level 0 by its approximation (far above the 1e-10 invariance
+    tolerance): the report records the certified end-force error, which bounds the measured one,
+    names the approximation in a note, and warns of nothing. A certificate that failed (forced here
+    by a method whose bound is 1e-14) is a warning naming the certificate, not round-off."""
+    from peri_cg.coarsening.localized import Localized
+
+    data = base_scene()
+    data["coarsening"].update(method="localized", radius=1)
+    report = run_inprocess(data, tmp_path / "honest")
+    assert not any("round-off" in w for w in report["warnings"]), report["warnings"]
+    for m in (1, 2):
+        row = levels(report)[m]
+        assert 1e-10 < row["rel_end_force_diff"] <= row["certified_end_force_error"] < 1.0, row
+    assert any("approximation" in note and "not round-off" in note for note in report["notes"]), report["notes"]
+
+    monkeypatch.setattr(Localized, "work_error_bound", lambda self, hierarchy, m, u: 1e-14)
+    report = run_inprocess(data, tmp_path / "forged")
+    failed = [w for w in report["warnings"] if "certificate failed" in w]
+    assert len(failed) == 2 and not any("round-off" in w for w in report["warnings"]), report["warnings"]
