@@ -372,3 +372,20 @@ def test_an_approximate_level_is_judged_by_its_certified_error_not_called_round_
     report = run_inprocess(data, tmp_path / "forged")
     failed = [w for w in report["warnings"] if "certificate failed" in w]
     assert len(failed) == 2 and not any("round-off" in w for w in report["warnings"]), report["warnings"]
+
+
+def test_a_level_denser_than_level_0_is_said_not_to_pay(tmp_path):
+    """report.json gives each level's nonzeros against level 0's, and a note for each coarse level
+    denser than level 0 (the exact method's dense levels) naming its uses; none for the others.
+    The plate at 40 x 20 nodes: its dense level 1 has more nonzeros than level 0, level 2 fewer."""
+    data = base_scene()
+    data["body"]["spacing"] = 0.02
+    report = run_inprocess(data, tmp_path)
+    rows = levels(report)
+    assert rows[0]["nonzeros_vs_level_0"] == 1.0
+    denser = {m for m, r in rows.items() if m > 0 and r["nonzeros"] > rows[0]["nonzeros"]}
+    noted = {m for m in rows if any(n.startswith(f"level {m}: ") and "denser than level 0" in n
+                                    for n in report["notes"])}
+    assert noted == denser and 0 < len(denser) < 2, (noted, {m: r["nonzeros"] for m, r in rows.items()})
+    for m in denser:
+        assert rows[m]["nonzeros_vs_level_0"] == pytest.approx(rows[m]["nonzeros"] / rows[0]["nonzeros"])

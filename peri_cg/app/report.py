@@ -13,6 +13,7 @@ def collect(context) -> dict:
 
     scene, model, hierarchy = context.scene, context.model, context.hierarchy
     levels = [level_record(context, lev) for lev in hierarchy.levels]
+    notes = list(context.notes) + denser_notes(levels)
     return {
         "scene": scene.name, "source": scene.source, "scene_sha256": scene.digest,
         "versions": environment(), "ranks": context.comm.getSize(),
@@ -30,7 +31,7 @@ def collect(context) -> dict:
         "coarsening": hierarchy.method.describe(),
         "counts": dict(hierarchy.counts),
         "warnings": list(context.warnings),
-        "notes": list(context.notes),
+        "notes": notes,
         "files": sorted(set(context.files) | {"report.json", "report.md"}),
     }
 
@@ -49,8 +50,20 @@ def level_record(context, lev) -> dict:
               "nonzeros": lev.nonzeros, "build_seconds": lev.seconds,
               "error_bound": float(lev.stats.get("error_bound", 0.0)) if lev.built else None,
               "reused_from_cache": lev.index in context.built_before}
+    level0 = context.hierarchy.levels[0]
+    if lev.built and level0.built and level0.nonzeros:
+        record["nonzeros_vs_level_0"] = lev.nonzeros / level0.nonzeros
     record.update(context.found.get(lev.index, {}))
     return record
+
+
+def denser_notes(levels: list[dict]) -> list[str]:
+    """A note for each coarse level with more nonzeros than level 0: as a solver of one load it
+    does not pay (its factorization and solve cost more than level 0's), what it is for instead."""
+    return [f"level {r['level']}: {r['nonzeros']} nonzeros, {r['nonzeros_vs_level_0']:.1f}x level 0's: denser than "
+            f"level 0, so it does not pay as the solver of a load; its uses are C^m (the micromodulus), refinement "
+            f"to level 0 and a preconditioner's coarse level"
+            for r in levels if r["level"] > 0 and r.get("nonzeros_vs_level_0", 0.0) > 1.0]
 
 
 def invariance_summary(levels: list[dict], plan) -> dict | None:
