@@ -50,7 +50,7 @@ class Implicit(Coarsener):
         localized = Localized(radius=self.radius, certify=False)
         P, _ = localized.prolongation(hierarchy, m, self.radius)
         try:
-            preconditioner = level0.operator.galerkin(P)
+            preconditioner = level0.operator.galerkin(P, block_size=level0.dof)
         finally:
             P.destroy()
         self.built.append(preconditioner)
