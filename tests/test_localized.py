@@ -154,17 +154,30 @@ def run_scene(data, out):
 
 
 def test_a_localized_scene_reports_its_bounds_and_reuses_its_cache(tmp_path, PETSc):
-    data = plate_scene(method="localized", tolerance=1e-6)
-    first = run_scene(data, tmp_path)
-    assert first["coarsening"].startswith("method 'localized'")
-    for record in first["levels"][1:]:
-        assert 0 < record["error_bound"] <= 1e-6
-        assert record["rel_end_force_diff"] <= 1e-4  # invariance within the method's accuracy
-    assert first["levels"][0]["error_bound"] == 0.0
-    again = run_scene(data, tmp_path)
-    assert {s["name"]: s["ran"] for s in again["stages"]}["coarsen"] is False  # the sparse levels came back
-    for a, b in zip(first["levels"], again["levels"]):
-        assert a["error_bound"] == b["error_bound"] and a["end_forces"] == b["end_forces"]
+    """`operator_tolerance` bounds the operator's error (any load); `tolerance` the work (end-force)
+    error of the scene's own loads, by a certified interval that brackets it: a smaller radius for
+    the same number, and the measured end-force error inside the interval's reach."""
+    radii = {}
+    for key in ("operator_tolerance", "tolerance"):
+        data = plate_scene(method="localized", **{key: 1e-6})
+        first = run_scene(data, tmp_path / key)
+        assert first["coarsening"].startswith("method 'localized'")
+        for record in first["levels"][1:]:
+            assert 0 < record["error_bound"]
+            if key == "operator_tolerance":
+                assert record["error_bound"] <= 1e-6 and "operator" in record["tolerance_target"]
+            else:
+                lower, upper = record["load_error_interval"]
+                assert 0 < lower <= upper <= 1e-6 and record["tolerance_target"] == "the scene's loads"
+                assert record["rel_end_force_diff"] <= 2 * upper, record  # first order in u^m for u*
+            assert record["rel_end_force_diff"] <= 1e-4  # invariance within the method's accuracy
+        radii[key] = [record["radius"] for record in first["levels"][1:]]
+        assert first["levels"][0]["error_bound"] == 0.0
+        again = run_scene(data, tmp_path / key)
+        assert {s["name"]: s["ran"] for s in again["stages"]}["coarsen"] is False  # the sparse levels came back
+        for a, b in zip(first["levels"], again["levels"]):
+            assert a["error_bound"] == b["error_bound"] and a["end_forces"] == b["end_forces"]
+    assert all(a <= b for a, b in zip(radii["tolerance"], radii["operator_tolerance"])), radii
 
 
 def test_a_key_of_another_method_is_a_clear_scene_error():
@@ -264,3 +277,28 @@ def test_the_localized_level_of_a_stiff_inclusion_does_not_depend_on_the_reuse(m
     fresh, _ = prolongation()
     for A, B in zip(reused, fresh):
         assert np.abs(A - B).max() <= 1e-12 * np.abs(B).max()
+
+
+@pytest.mark.parametrize("radius", [1, 2, 4])
+def test_the_load_error_interval_brackets_the_exact_work_error(radius, PETSc):
+    """work_error_interval against the exact level (the dense Schur complement K*): for a coarse
+    displacement u, lower <= u^T (K^m - K*) u / u^T K^m u <= upper, the interval within 10 % of
+    its lower end, on a cracked composite plate whose error falls by orders with the radius."""
+    from peri_cg.coarsening.layout import free_mask
+    from peri_cg.coarsening.localized import work_error_interval
+
+    plate = pc.grid([1.6, 0.8], 0.05).with_materials([(pc.Box([0, 0.3], [1.6, 0.5]), 1)])
+    bonds = pc.cut(plate, pc.find_bonds(plate, 0.15075), [pc.SegmentCrack([0.8, 0.0], [0.8, 0.35])])
+    laws = [pc.BondBased(youngs_modulus=1.0), pc.BondBased(youngs_modulus=30.0)]
+    K0 = pc.stiffness(plate, bonds, laws)
+    keep = clamped(plate)
+    local = coarsen(plate, K0, 2, 1, keep, "localized", radius=radius, parts=stiffness_parts(plate, bonds, laws))
+    exact = coarsen(plate, K0, 2, 1, keep, "exact")
+    level, star = local[1], exact[1].operator.to_dense()
+    u = np.random.default_rng(radius).standard_normal(level.n_dofs)
+    Km = level.operator.to_dense()
+    truth = float(u @ (Km - star) @ u) / float(u @ Km @ u)
+    lower, upper = work_error_interval(local[0].operator, level.transfer.P, level.operator, free_mask(local, 1), u,
+                                       level.stats["lambda_min_ff"])
+    assert lower <= truth * (1 + 1e-9) and truth <= upper, (lower, truth, upper)
+    assert upper - lower <= 0.1 * lower + 1e-12, (lower, upper)

@@ -350,13 +350,13 @@ def test_more_ranks_than_nodes_is_a_clear_error_on_the_distributed_route():
             route.run_model(context)
 
 
-# --- invariance of an approximate level: its own certified error, not round-off ---------------
+# --- invariance of an approximate level: its own error estimate, not round-off -----------------
 
-def test_an_approximate_level_is_judged_by_its_certified_error_not_called_round_off(tmp_path, monkeypatch):
+def test_an_approximate_level_is_judged_by_its_error_estimate_not_called_round_off(tmp_path, monkeypatch):
     """A localized level differs from level 0 by its approximation (far above the 1e-10 invariance
-    tolerance): the report records the certified end-force error, which bounds the measured one,
-    names the approximation in a note, and warns of nothing. A certificate that failed (forced here
-    by a method whose bound is 1e-14) is a warning naming the certificate, not round-off."""
+    tolerance): the report records the end-force error estimate, which bounds the measured one,
+    names the approximation in a note, and warns of nothing. A bound that failed (forced here by a
+    method whose bound is 1e-14) is a warning naming the bound, not round-off."""
     from peri_cg.coarsening.localized import Localized
 
     data = base_scene()
@@ -365,12 +365,12 @@ def test_an_approximate_level_is_judged_by_its_certified_error_not_called_round_
     assert not any("round-off" in w for w in report["warnings"]), report["warnings"]
     for m in (1, 2):
         row = levels(report)[m]
-        assert 1e-10 < row["rel_end_force_diff"] <= row["certified_end_force_error"] < 1.0, row
+        assert 1e-10 < row["rel_end_force_diff"] <= row["end_force_error_estimate"] < 1.0, row
     assert any("approximation" in note and "not round-off" in note for note in report["notes"]), report["notes"]
 
     monkeypatch.setattr(Localized, "work_error_bound", lambda self, hierarchy, m, u: 1e-14)
     report = run_inprocess(data, tmp_path / "forged")
-    failed = [w for w in report["warnings"] if "certificate failed" in w]
+    failed = [w for w in report["warnings"] if "bound failed" in w]
     assert len(failed) == 2 and not any("round-off" in w for w in report["warnings"]), report["warnings"]
 
 

@@ -50,6 +50,9 @@ def level_record(context, lev) -> dict:
               "nonzeros": lev.nonzeros, "build_seconds": lev.seconds,
               "error_bound": float(lev.stats.get("error_bound", 0.0)) if lev.built else None,
               "reused_from_cache": lev.index in context.built_before}
+    if lev.built:  # what a tolerance chose, and for what (coarsening/localized.py)
+        record.update({key: lev.stats[key] for key in ("radius", "radii_tried", "tolerance_target",
+                                                       "load_error_interval") if key in lev.stats})
     level0 = context.hierarchy.levels[0]
     if lev.built and level0.built and level0.nonzeros:
         record["nonzeros_vs_level_0"] = lev.nonzeros / level0.nonzeros

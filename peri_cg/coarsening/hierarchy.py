@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -131,6 +131,9 @@ class Hierarchy:
         self.body = body
         self.layout = layout or Replicated()
         self.parts = parts  # K^0 in rank-one parts (model.assembly.StiffnessParts), for local methods
+        # The coarse solution of the user's loads on a level (a Level in, its DOF vector out), when
+        # there is a problem: a method whose tolerance targets the loads' error solves with it.
+        self.load_solution: Callable[[Level], np.ndarray] | None = None
         self.levels = levels
         self.method = method
         self.comm = comm

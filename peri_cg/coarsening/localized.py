@@ -72,44 +72,74 @@ class Localized(Coarsener):
 
     name = "localized"
     SCHEMA = {"radius": (int, False, None), "tolerance": ((int, float), False, None),
-              "group": (int, False, None)}
-    EXAMPLES = [{"radius": 2}, {"tolerance": 1e-8}]
+              "operator_tolerance": ((int, float), False, None), "group": (int, False, None)}
+    EXAMPLES = [{"radius": 2}, {"tolerance": 1e-8}, {"operator_tolerance": 1e-8}]
     needs_parts = True
 
     def __init__(self, radius: int | None = None, tolerance: float | None = None, group: int | None = None,
-                 certify: bool = True):
-        given = {k: v for k, v in dict(radius=radius, tolerance=tolerance, group=group).items() if v is not None}
+                 certify: bool = True, operator_tolerance: float | None = None):
+        given = {k: v for k, v in dict(radius=radius, tolerance=tolerance, group=group,
+                                       operator_tolerance=operator_tolerance).items() if v is not None}
         super().__init__(**given)
-        if radius is not None and tolerance is not None:
-            raise InputError("coarsening: give radius or tolerance, not both (tolerance chooses the radius)",
-                             field="coarsening.tolerance")
+        chosen = [key for key in ("radius", "tolerance", "operator_tolerance") if given.get(key) is not None]
+        if len(chosen) > 1:
+            raise InputError(f"coarsening: give radius or tolerance (the error of the scene's loads) or "
+                             f"operator_tolerance (the error for any load), one of them, not {' and '.join(chosen)}: "
+                             f"a tolerance chooses the radius", field=f"coarsening.{chosen[1]}")
         for key, value in (("radius", radius), ("group", group)):
             if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
                 raise InputError(f"must be a whole number >= 1, got {value!r}", field=f"coarsening.{key}")
-        if tolerance is not None and not (isinstance(tolerance, (int, float)) and not isinstance(tolerance, bool)
-                                          and 0 < tolerance < 1):
-            raise InputError(f"must be a number in (0, 1), e.g. 1e-6, got {tolerance!r}",
-                             field="coarsening.tolerance")
+        for key, value in (("tolerance", tolerance), ("operator_tolerance", operator_tolerance)):
+            if value is not None and not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                                          and 0 < value < 1):
+                raise InputError(f"must be a number in (0, 1), e.g. 1e-6, got {value!r}", field=f"coarsening.{key}")
         self.radius = None if radius is None else int(radius)
         self.tolerance = None if tolerance is None else float(tolerance)
+        self.operator_tolerance = None if operator_tolerance is None else float(operator_tolerance)
         self.group = None if group is None else int(group)
-        self.certify = bool(certify) or self.tolerance is not None
+        self.certify = bool(certify) or self.tolerance is not None or self.operator_tolerance is not None
         self._builder = (None, None)  # (a layout's patches, their Builder): reused while the patches are
         self._lambda_min: dict[int, float] = {}
 
     def build(self, hierarchy, m: int) -> LevelBuild:
+        """Level m at the fixed radius, or at the smallest radius whose bound meets the tolerance:
+        `tolerance` bounds the relative work (end-force) error of the scene's own loads (the upper
+        end of `load_error_interval` at the level's solution of them, `hierarchy.load_solution`),
+        `operator_tolerance` the operator bound (`error_bound`, any load). Without loads to solve
+        (`load_solution` None) a `tolerance` is taken for the operator bound, and the stats say so."""
+        loads = self.tolerance is not None and hierarchy.load_solution is not None
+
         def attempt(radius):
             P, stats = self.prolongation(hierarchy, m, radius)
             K, bounds = self.galerkin_level(hierarchy, m, P)
-            return (P, K), dict(stats, **bounds)
+            stats = dict(stats, **bounds)
+            if loads:
+                stats.update(self.load_error(hierarchy, m, P, K, stats["lambda_min_ff"]))
+            return (P, K), stats
 
-        if self.tolerance is None:
+        tolerance = self.tolerance if self.tolerance is not None else self.operator_tolerance
+        if tolerance is None:
             (P, K), stats = attempt(self.radius or DEFAULT_RADIUS)
         else:
-            (P, K), stats = search_radius(attempt, self.tolerance, m,
-                                          discard=lambda built: (built[0].destroy(), built[1].destroy()))
+            (P, K), stats = search_radius(attempt, tolerance, m,
+                                          discard=lambda built: (built[0].destroy(), built[1].destroy()),
+                                          key="load_error_bound" if loads else "error_bound")
+            stats["tolerance_target"] = ("the scene's loads" if loads else "any load (operator bound)" if
+                                         self.tolerance is None else "any load (operator bound: no loads to solve)")
         self.built += [P, K]
         return LevelBuild(K, SparseTransfer(P, 0, m), stats)
+
+    def load_error(self, hierarchy, m: int, P, K, lam_min: float) -> dict:
+        """The certified interval of the relative work error of the scene's loads on the level
+        (P, K^m) (`work_error_interval` at their coarse solution)."""
+        from peri_cg.coarsening.hierarchy import Level
+
+        coarse = hierarchy.levels[m]
+        level = Level(m, coarse.nodes, coarse.volumes, K, coarse.dof, pieces=coarse.pieces,
+                      transfer=SparseTransfer(P, 0, m))
+        u = hierarchy.load_solution(level)
+        lower, upper = work_error_interval(hierarchy.levels[0].operator, P, K, free_mask(hierarchy, m), u, lam_min)
+        return {"load_error_interval": [lower, upper], "load_error_bound": beyond_first_order(upper)}
 
     def prolongation(self, hierarchy, m: int, radius: int):
         """(P = P_0 + sum_G Q_G as an operator on the hierarchy's layout, its stats)."""
@@ -178,10 +208,8 @@ class Localized(Coarsener):
         lam = level.stats.get("lambda_min_ff")
         if not lam:
             return float(level.stats.get("error_bound", 0.0))
-        u = np.asarray(u, dtype=float).ravel()
-        Ru = (hierarchy.levels[0].operator @ level.transfer.prolong(u))[free_mask(hierarchy, m)]
-        work = float(u @ (level.operator @ u))
-        return float(Ru @ Ru / lam / work) + ROUNDOFF if work > 0 else float("inf")
+        return beyond_first_order(work_error_interval(hierarchy.levels[0].operator, level.transfer.P,
+                                                      level.operator, free_mask(hierarchy, m), u, lam)[1])
 
     def transfer_from_cache(self, arrays: dict, m: int) -> SparseTransfer:
         return transfer_from_cache(arrays, m)
@@ -280,7 +308,57 @@ class Builder:
         return out
 
 
-def search_radius(attempt, tolerance: float, m: int, discard=None):
+def work_error_interval(K0, P, K, free: np.ndarray, u: np.ndarray, lam_min: float, steps: int = 5,
+                        gap: float = 0.1, max_steps: int = 100):
+    """[lower, upper] of the relative work error u^T (K^m - K*) u / u^T K^m u of a coarse solution
+    u on the level K^m = P^T K^0 P. The error is b^T K_ff^-1 b with b = R u = (K^0 P u)_f (module
+    docstring); k Jacobi-PCG steps on K_ff x = b from 0 give b^T x_k <= b^T K_ff^-1 b <=
+    b^T x_k + ||r_k||^2 / lambda_min(K_ff) (Galerkin: the energy error of x_k is r_k^T K_ff^-1 r_k),
+    with the certified lower bound `lam_min`: at least `steps` steps, and more (up to `max_steps`)
+    until the interval's width is within `gap` of its lower end (5 steps bracketed the seed's bar's
+    level 1 to 1 %; its level 3 needed more: docs/performance.md). At the level's own solution u in
+    place of the exact level's u*: first-order accurate (`work_error_bound`). Any backend
+    (operator products only)."""
+    u = np.asarray(u, dtype=float).ravel()
+    b = (K0 @ (P @ u))[free]
+    work = float(u @ (K @ u))
+    if not work > 0:
+        return float("inf"), float("inf")
+    index = np.flatnonzero(free)
+    K_ff = K0.block(index, index)
+    try:
+        d = K_ff.diagonal()
+        x, r = np.zeros_like(b), b.copy()
+        z = r / d
+        p, rz = z.copy(), float(r @ z)
+        for k in range(max_steps if rz > 0 else 0):
+            if k >= steps and float(r @ r) / lam_min <= gap * float(b @ x):
+                break
+            Ap = K_ff @ p
+            alpha = rz / float(p @ Ap)
+            x += alpha * p
+            r -= alpha * Ap
+            z = r / d
+            rz, previous = float(r @ z), rz
+            p = z + (rz / previous) * p
+    finally:
+        K_ff.destroy()
+    lower = float(b @ x)
+    return lower / work, (lower + float(r @ r) / lam_min) / work + ROUNDOFF
+
+
+def beyond_first_order(upper: float) -> float:
+    """The work error of the exact level's solution u* from the interval's upper end e at the
+    level's own solution u^m: with Delta the end-force work error, e(u^m) <= Delta <= e(u*) <=
+    e(u^m) / (1 - sqrt(rho))^2, rho the largest relative error of K^m on the free coarse DOFs
+    (Galerkin orthogonality of u^m); with rho taken as e itself (the error in the direction of the
+    solution, a lower bound of rho) this is an estimate, not a proof: e (1 + 2 sqrt(e) + ...). It
+    kept the measured end-force error below it where the interval alone did not (a plate at
+    radius 1: 5.5e-3 measured, 5.4e-3 the upper end, 6.3e-3 this)."""
+    return upper / (1.0 - np.sqrt(upper)) ** 2 if upper < 1 else float("inf")
+
+
+def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "error_bound"):
     """The smallest tried radius whose bound meets `tolerance` (or MAX_RADIUS): radius 2, then the
     radius predicted from the bound's decay (DECAY per cell at first, then as measured).
     `attempt(radius)` builds the level at that radius and returns (what it built, its bounds);
@@ -292,10 +370,10 @@ def search_radius(attempt, tolerance: float, m: int, discard=None):
         if built is not None and discard is not None:
             discard(built)
         built, bounds[radius] = attempt(radius)
-        bound = bounds[radius]["error_bound"]
+        bound = bounds[radius][key]
         if bound <= tolerance or radius >= MAX_RADIUS:
             break
-        known = sorted((r, s["error_bound"]) for r, s in bounds.items() if np.isfinite(s["error_bound"]))
+        known = sorted((r, s[key]) for r, s in bounds.items() if np.isfinite(s[key]))
         rate = DECAY
         if len(known) >= 2 and known[-2][1] > known[-1][1] > 0:
             rate = (known[-1][1] / known[-2][1]) ** (1.0 / (known[-1][0] - known[-2][0]))
@@ -304,9 +382,9 @@ def search_radius(attempt, tolerance: float, m: int, discard=None):
         needed = radius + int(np.ceil(np.log(tolerance / last) / np.log(rate))) if known else radius + 2
         radius = min(MAX_RADIUS, max(needed, radius + 1))
     stats = bounds[radius]
-    if stats["error_bound"] > tolerance:
+    if stats[key] > tolerance:
         log.warning("level %d: error bound %.1e above the tolerance %.0e at the largest radius %d",
-                    m, stats["error_bound"], tolerance, radius)
+                    m, stats[key], tolerance, radius)
     return built, dict(stats, radii_tried=sorted(bounds))
 
 

@@ -167,8 +167,17 @@ def run_coarsen(context: Context) -> None:
                                     mass=nodal_masses(model), parts=context.parts)
     elif context.parts is not None:  # a cached hierarchy that builds more levels
         context.hierarchy.parts = context.parts
+    if model.problem.conditions:  # a tolerance of the localized method targets these loads' error
+        context.hierarchy.load_solution = load_solver(model.problem, context.comm)
     for m in progress(plan.operator_levels, "coarsen", context.comm):
         context.hierarchy[m]
+
+
+def load_solver(problem, comm):
+    """The coarse solution of the scene's loads on a level (its DOF vector), for the method."""
+    from peri_cg.solvers.problem import solve
+
+    return lambda level: solve(level, problem, comm).u.ravel()
 
 
 def cached_operators(context: Context) -> str | None:

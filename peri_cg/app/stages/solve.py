@@ -43,11 +43,12 @@ def run_invariance(context: Context) -> None:
 
 
 def judge_difference(context: Context, r, worst: float) -> None:
-    """A level's difference to level 0 against what its method certifies. An exact level (error
+    """A level's difference to level 0 against what its method bounds. An exact level (error
     bound 0) is held to the invariance tolerance: above it the cause is round-off. An approximate
-    level is held to its own certified end-force error (the method's `work_error_bound` at its
-    solution): within it, a note names the approximation and both numbers; above it, a warning
-    (a bound that does not hold is a defect). Its displacements differ by the approximation of
+    level is held to its own end-force error estimate (the method's `work_error_bound` at its
+    solution; the localized method's is an upper estimate, coarsening/localized.py): within it, a
+    note names the approximation and both numbers; above it, a warning (an estimate that does not
+    hold is a defect to report). Its displacements differ by the approximation of
     the transfer too, which the note says when they are the larger."""
     plan, level = context.plan, context.hierarchy[r.level]
     bound = float(level.stats.get("error_bound", 0.0) or 0.0)
@@ -58,21 +59,21 @@ def judge_difference(context: Context, r, worst: float) -> None:
                          f"outputs.stability for its condition number)")
         return
     u = context.solutions[r.level].u.ravel()
-    certified = float(context.hierarchy.method.work_error_bound(context.hierarchy, r.level, u))
-    context.found[r.level]["certified_end_force_error"] = certified
-    if not np.isfinite(certified):
+    estimate = float(context.hierarchy.method.work_error_bound(context.hierarchy, r.level, u))
+    context.found[r.level]["end_force_error_estimate"] = estimate
+    if not np.isfinite(estimate):
         context.notes.append(f"level {r.level}: an approximation ({context.hierarchy.method.describe()}) without a "
-                             f"certified error; it differs from level 0 by {worst:.2e}")
-    elif r.rel_end_force_diff > certified:
+                             f"error estimate; it differs from level 0 by {worst:.2e}")
+    elif r.rel_end_force_diff > estimate:
         context.warn(f"level {r.level}: its end force differs from level 0 by {r.rel_end_force_diff:.2e}, above the "
-                     f"certified approximation error {certified:.2e} of its method "
-                     f"({context.hierarchy.method.describe()}): the certificate failed; please report this scene")
+                     f"estimated approximation error {estimate:.2e} of its method "
+                     f"({context.hierarchy.method.describe()}): the bound failed; please report this scene")
     elif worst > plan.tolerance:
         which = ("end force" if r.rel_end_force_diff >= r.max_rel_displacement_diff
                  else "displacements (the approximate transfer)")
         context.notes.append(f"level {r.level}: differs from level 0 by {worst:.2e} in its {which}: the approximation "
                              f"of {context.hierarchy.method.describe()}, not round-off; its end force is within the "
-                             f"certified approximation error {certified:.2e}")
+                             f"estimated approximation error {estimate:.2e}")
 
 
 # An InputError of a solve: e.g. a piece that no displacement condition holds.
