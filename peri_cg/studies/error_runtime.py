@@ -52,7 +52,7 @@ class SweepRow:
 
 def default_variants(radii=RADII, tolerances=TOLERANCES, implicit=IMPLICIT_TOLERANCES) -> list[tuple[str, dict]]:
     return ([("exact", {})] + [("localized", {"radius": r}) for r in radii]
-            + [("localized", {"tolerance": t}) for t in tolerances]
+            + [("localized", {"operator_tolerance": t}) for t in tolerances]
             + [("implicit", {"tolerance": t}) for t in implicit])
 
 

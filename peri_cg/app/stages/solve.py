@@ -62,7 +62,7 @@ def judge_difference(context: Context, r, worst: float) -> None:
     estimate = float(context.hierarchy.method.work_error_bound(context.hierarchy, r.level, u))
     context.found[r.level]["end_force_error_estimate"] = estimate
     if not np.isfinite(estimate):
-        context.notes.append(f"level {r.level}: an approximation ({context.hierarchy.method.describe()}) without a "
+        context.notes.append(f"level {r.level}: an approximation ({context.hierarchy.method.describe()}) without an "
                              f"error estimate; it differs from level 0 by {worst:.2e}")
     elif r.rel_end_force_diff > estimate:
         context.warn(f"level {r.level}: its end force differs from level 0 by {r.rel_end_force_diff:.2e}, above the "
