@@ -287,6 +287,12 @@ class Hierarchy:
                 level.lumped_mass = self.selection().aggregate(below.nodes, self.nodal_mass(m - 1), level.nodes, m)
         return level.lumped_mass
 
+    def trial_level(self, m: int, operator: LevelOperator, transfer: Transfer) -> Level:
+        """Level m with a candidate operator and transfer, not stored (a method trying a knob
+        solves the loads on it, `load_solution`)."""
+        level = self.levels[m]
+        return Level(m, level.nodes, level.volumes, operator, level.dof, pieces=level.pieces, transfer=transfer)
+
     def selection(self) -> Selection:
         """The node-selection rules the levels were chosen by (their aggregation gives the masses)."""
         return Selection(self.body)

@@ -132,12 +132,7 @@ class Localized(Coarsener):
     def load_error(self, hierarchy, m: int, P, K, lam_min: float) -> dict:
         """The certified interval of the relative work error of the scene's loads on the level
         (P, K^m) (`work_error_interval` at their coarse solution)."""
-        from peri_cg.coarsening.hierarchy import Level
-
-        coarse = hierarchy.levels[m]
-        level = Level(m, coarse.nodes, coarse.volumes, K, coarse.dof, pieces=coarse.pieces,
-                      transfer=SparseTransfer(P, 0, m))
-        u = hierarchy.load_solution(level)
+        u = hierarchy.load_solution(hierarchy.trial_level(m, K, SparseTransfer(P, 0, m)))
         lower, upper = work_error_interval(hierarchy.levels[0].operator, P, K, free_mask(hierarchy, m), u, lam_min)
         return {"load_error_interval": [lower, upper], "load_error_bound": beyond_first_order(upper)}
 
