@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_one_route.py --against /tmp/base          (another checkout)
     .venv/bin/python benchmarks/bench_one_route.py --against /tmp/base --pairs 7
+    .venv/bin/python benchmarks/bench_one_route.py --against /tmp/prev --pairs 4 --cases seed
 
 The one-route refactor (every sparse method written once against the operator interface) must
 keep the serial time of the small cases within 10 %. Each case builds its coarse levels on one
@@ -30,6 +31,7 @@ CASES = [("bar localized r=2", "bar", "localized", {"radius": 2}),
          ("bar smoothed s=1", "bar", "smoothed", {"sweeps": 1}),
          ("bar implicit r=2", "bar", "implicit", {"radius": 2, "tolerance": 1e-10}),
          ("block LPS localized r=1", "block", "localized", {"radius": 1})]
+SEED = [("seed's bar localized r=7", "seed", "localized", {"radius": 7})]  # --seed: the seed's bar, 12,800 DOFs
 
 
 def body_of(name):
@@ -37,6 +39,13 @@ def body_of(name):
 
     import peri_cg as pc
 
+    if name == "seed":
+        from peri_cg.examples import composite_bar_crack, level0_stiffness
+
+        example = composite_bar_crack()
+        body = example.body
+        keep = np.flatnonzero(body.points[:, 0] < body.points[:, 0].min() + body.h)
+        return body, example.bonds, example.materials, 1, keep
     if name == "bar":
         body = pc.grid((2.0, 1.0), 0.05)
         law, horizon, levels = pc.BondBased(youngs_modulus=1e9, plane="stress"), 3.015 * 0.05, 3
@@ -59,7 +68,7 @@ def worker() -> None:
     from peri_cg.model.assembly import stiffness_parts
 
     out = {}
-    for label, name, method, options in CASES:
+    for label, name, method, options in chosen(sys.argv[sys.argv.index("--cases") + 1:]):
         body, bonds, law, levels, keep = body_of(name)
         K0 = pc.stiffness(body, bonds, law)
         parts = stiffness_parts(body, bonds, law)
@@ -74,10 +83,14 @@ def worker() -> None:
     print(json.dumps(out))
 
 
-def run(tree: str) -> dict:
+def chosen(groups) -> list:
+    return [case for group in groups for case in {"small": CASES, "seed": SEED}[group]]
+
+
+def run(tree: str, groups) -> dict:
     env = dict(os.environ, PYTHONPATH=tree)
-    done = subprocess.run([sys.executable, os.path.abspath(__file__), "--worker"], env=env, capture_output=True,
-                          text=True, check=True)
+    done = subprocess.run([sys.executable, os.path.abspath(__file__), "--worker", "--cases", *groups],
+                          env=env, capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -87,6 +100,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--against", help="the other checkout (its root, holding peri_cg/)")
     parser.add_argument("--pairs", type=int, default=5)
+    parser.add_argument("--cases", nargs="+", choices=("small", "seed"), default=["small"],
+                        help="small: the cases below; seed: the seed's bar (12,800 DOFs) at radius 7")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -98,15 +113,15 @@ def main() -> None:
 
     this = os.path.dirname(HERE)
     runs = {"this": [], "other": []}
-    run(this)  # warm-up: the file caches of both trees
-    run(args.against)
+    run(this, args.cases)  # warm-up: the file caches of both trees
+    run(args.against, args.cases)
     for _ in range(args.pairs):
-        runs["this"].append(run(this))
-        runs["other"].append(run(args.against))
+        runs["this"].append(run(this, args.cases))
+        runs["other"].append(run(args.against, args.cases))
     print(f"BLAS kernel: {blas_kernel()}; {args.pairs} pairs, this = {this}, other = {args.against}\n")
     print("| case | this s (median) | other s (median) | this / other (median) | range |")
     print("|---|---:|---:|---:|---|")
-    for label, *_ in CASES:
+    for label, *_ in chosen(args.cases):
         a = np.array([r[label] for r in runs["this"]])
         b = np.array([r[label] for r in runs["other"]])
         ratio = a / b

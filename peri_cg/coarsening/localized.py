@@ -254,7 +254,7 @@ class Builder:
         tree = cKDTree(self.points)
         reach = 0.5 * size + radius * self.cell + 1e-9 * self.cell
         patches = tree.query_ball_point(centres, reach, p=np.inf) if len(starts) else []
-        Q = sp.csr_matrix(self.P0.shape)
+        sums: list[sp.csr_matrix] = []  # partial sums of the batches (`add_partial`)
         batch: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         # Many small dense factorizations: a threaded BLAS only adds its start-up (and, on a busy
         # machine, spin-waiting threads: 26 ms instead of 0.1 ms a solve, measured) to each.
@@ -264,8 +264,11 @@ class Builder:
                 batch.append(self._corrector(order[a:b], np.asarray(patches[g], dtype=np.int64)))
                 entries += batch[-1][2].size
                 if entries >= BATCH_ENTRIES or g == len(starts) - 1:  # bounded memory of the triplets
-                    Q = Q + assemble_triplets(batch, self.P0.shape)
+                    add_partial(sums, assemble_triplets(batch, self.P0.shape))
                     batch, entries = [], 0
+        Q = sp.csr_matrix(self.P0.shape)
+        for partial in sums:
+            Q = Q + partial
         self.seconds = time.perf_counter() - t0
         return Q
 
@@ -301,6 +304,17 @@ class Builder:
         finally:
             position[dofs] = -1
         return out
+
+
+def add_partial(sums: list, M: sp.csr_matrix) -> None:
+    """Push M onto a stack of partial sums, merging the top two while the lower is no more than
+    twice the upper's size: the sizes fall geometrically down the stack (memory within a few
+    times the total's), and each entry is copied O(log batches) times instead of once per batch
+    (adding each batch to the whole sum so far was 0.8 s of a 15 s level build on the seed's bar)."""
+    sums.append(M)
+    while len(sums) >= 2 and sums[-2].nnz <= 2 * sums[-1].nnz:
+        upper = sums.pop()
+        sums[-1] = sp.csr_matrix(sums[-1] + upper)
 
 
 def work_error_interval(K0, P, K, free: np.ndarray, u: np.ndarray, lam_min: float, steps: int = 5,

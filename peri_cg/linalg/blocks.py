@@ -14,33 +14,45 @@ level-operator types (linalg/local.py) that looks at which they are.
 """
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 
 def block_key(A) -> tuple:
-    """The block's size, pattern and values, each row's to 10 digits of that row's largest,
-    with those largest to 10 significant digits. Per row, not of the whole block: a block may
-    be another times a factor (a patch inside a stiffer material), and at a stiffness contrast
-    the soft rows' entries lie far below the block's largest. Two blocks share a key only if
-    their diagonally scaled matrices agree to 1e-10, which bounds what a reused factorization
-    changes in a corrector; the contrast does not enter that bound."""
+    """The block's size, pattern and values, each row's to 10 digits of that row's largest (the
+    nearest multiple of 1e-10 of it), with those largest to 10 significant digits. Per row, not of
+    the whole block: a block may be another times a factor (a patch inside a stiffer material),
+    and at a stiffness contrast the soft rows' entries lie far below the block's largest. Two
+    blocks share a key only if their diagonally scaled matrices agree to 1e-10, which bounds what
+    a reused factorization changes in a corrector; the contrast does not enter that bound.
+
+    The quantized values are formed in one array and hashed where they lie (SHA-1 of the buffer):
+    a bytes copy and an absolute-value temporary, each a fresh block-sized array, were most of
+    the 18 ms a key of a 1,100-row block cost, more than the factorization it saves on the seed's
+    bar; now 10 ms (measured)."""
     if sp.issparse(A):
         A = sp.csr_matrix(A)
         A.sort_indices()
         rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
         largest = np.zeros(A.shape[0])
         np.maximum.at(largest, rows, np.abs(A.data))
-        scaled = A.data / np.where(largest > 0, largest, 1.0)[rows]
+        values, scale = A.data, (1e10 / np.where(largest > 0, largest, 1.0))[rows]
         pattern = (hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
     else:
-        largest = np.abs(A).max(axis=1)
-        scaled = A / np.where(largest > 0, largest, 1.0)[:, None]
+        A = np.asarray(A)
+        largest = np.maximum(A.max(axis=1), -A.min(axis=1))
+        values, scale = A, (1e10 / np.where(largest > 0, largest, 1.0))[:, None]
         pattern = ()
+    scaled = values * scale
+    np.rint(scaled, out=scaled)
+    scaled += 0.0  # no -0.0
     mantissa, exponent = np.frexp(largest)
     magnitude = np.stack([np.round(mantissa * 2.0**33), exponent]).astype(np.int64)
-    return (A.shape[0], hash(magnitude.tobytes()), hash((np.round(scaled, 10) + 0.0).tobytes())) + pattern  # + 0.0: no -0.0
+    digest = hashlib.sha1(scaled).digest()  # hashed where it lies (a bytes copy would be a fresh block)
+    return (A.shape[0], hash(magnitude.tobytes()), digest) + pattern
 
 
 def spd_solver(A, limit: int):
