@@ -1,12 +1,13 @@
-"""The level-1 Galerkin product P^T (K^0 P) of the seed's bar: scipy CSR against block CSR (BSR).
+"""The level-1 Galerkin product P^T (K^0 P) of the seed's bar: scipy CSR, block CSR (BSR) and dense tiles.
 
     .venv/bin/python benchmarks/bench_galerkin.py [--radii 4 8] [--repeat 3]
 
 The seed's bar (4 x 1, h = 0.025: 6400 nodes, 12,800 DOFs, bond-based, plane stress), level 1
 of the localized method at each radius: P is built once, then K P and P^T (K P) are timed with
-scipy's CSR SpGEMM and with its BSR SpGEMM on 2 x 2 node blocks (what
-`SparseOperator.galerkin(..., block_size=2)` runs), one BLAS thread, the best of `--repeat`; the
-largest entry difference of the two products is printed (relative to the largest entry). The BLAS
+scipy's CSR SpGEMM, with its BSR SpGEMM on 2 x 2 node blocks (`SparseOperator.galerkin(...,
+block_size=2)`) and by dense GEMMs over tiles of 8 x 8 coarse cells (`linalg.local.tiled_galerkin`,
+what the localized method runs when K^m fits dense), one BLAS thread, the best of `--repeat`; the
+largest entry difference to the CSR product is printed (relative to the largest entry). The BLAS
 kernel is printed; nothing is written.
 """
 import argparse
@@ -28,6 +29,7 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 import peri_cg as pc  # noqa: E402
 from peri_cg.app.environment import blas_kernel  # noqa: E402
 from peri_cg.coarsening.hierarchy import coarsen  # noqa: E402
+from peri_cg.linalg.local import tiled_galerkin  # noqa: E402
 from peri_cg.model.assembly import stiffness_parts  # noqa: E402
 
 
@@ -49,8 +51,8 @@ def main():
     parts = stiffness_parts(body, bonds, law)
     keep = np.flatnonzero(body.points[:, 0] < h)
     print(f"BLAS kernel: {blas_kernel()}; the seed's bar, {K0.shape[0]} DOFs, {K0.nnz} nonzeros, best of {args.repeat}\n")
-    print("| radius | nonzeros P | nonzeros K^1 | CSR s | BSR s | CSR / BSR | max rel entry difference |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
+    print("| radius | nonzeros P | nonzeros K^1 | CSR s | BSR s | tiles s | CSR / BSR | CSR / tiles | max rel difference |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for radius in args.radii:
         hierarchy = coarsen(body, K0, 2, 1, keep, "localized", radius=radius, parts=parts, build=[])
         P = hierarchy.method.prolongation(hierarchy, 1, radius)[0].array
@@ -58,8 +60,11 @@ def main():
         with threadpool_limits(1):
             csr, G = best(lambda: P.T @ (K @ P), args.repeat)
             bsr, Gb = best(lambda: P.T.tobsr((2, 2)) @ (K @ P).tobsr((2, 2)), args.repeat)
-        difference = abs(G - Gb.tocsr()).max() / abs(G).max()
-        print(f"| {radius} | {P.nnz} | {G.nnz} | {csr:.2f} | {bsr:.2f} | {csr / bsr:.2f} | {difference:.1e} |")
+            tiles = hierarchy.layout.row_tiles(hierarchy, 1)
+            tiled, Gt = best(lambda: sp.csr_matrix(tiled_galerkin(P, sp.csr_matrix(K @ P), tiles)), args.repeat)
+        difference = max(abs(G - Gb.tocsr()).max(), abs(G - Gt).max()) / abs(G).max()
+        print(f"| {radius} | {P.nnz} | {G.nnz} | {csr:.2f} | {bsr:.2f} | {tiled:.2f} | {csr / bsr:.2f} | "
+              f"{csr / tiled:.2f} | {difference:.1e} |")
         hierarchy.close()
 
 

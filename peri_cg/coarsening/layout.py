@@ -42,6 +42,9 @@ from peri_cg.model.body import Body
 from peri_cg.model.discretization import Discretization
 
 
+TILE = 8  # level-m cells along each axis of a tile of rows (`row_tiles`)
+
+
 @dataclasses.dataclass
 class Patches:
     """One process's share of a localized level: `K` the level-0 stiffness on its nodes (scipy;
@@ -97,6 +100,15 @@ class Replicated:
     def prolongation(self, patches: Patches, Q: sp.csr_matrix) -> SparseOperator:
         return SparseOperator(patches.P0 + Q)
 
+    def row_tiles(self, hierarchy, m: int) -> np.ndarray:
+        """A label per level-0 DOF: the square (cube) of TILE level-m cells its node lies in, for
+        the Galerkin product by dense tiles (linalg/local.tiled_galerkin; 8 cells: 2.14 s against
+        2.5-3.1 s for 4-6 and 2.25 for 12 at radius 7 on the seed's bar, measured)."""
+        body, dof = hierarchy.body, hierarchy.levels[0].dof
+        cells = np.floor((body.points - body.points.min(axis=0)) / (TILE * body.h * 2**m)).astype(np.int64)
+        label = np.ravel_multi_index(cells.T, cells.max(axis=0) + 1)
+        return np.repeat(label, dof)
+
     def release(self):
         self._patches = {}
 
@@ -139,6 +151,10 @@ class Distributed:
         patches = petsc.on_every_rank(self.comm, build)
         patches.local = local
         return patches
+
+    def row_tiles(self, hierarchy, m: int) -> None:
+        """None: the distributed Galerkin product is PETSc's."""
+        return None
 
     def prolongation(self, patches: Patches, Q: sp.csr_matrix) -> PetscOperator:
         """The owned rows of P_0 + Q (local rows 0..owned-1 are the global rows first..stop-1) stay

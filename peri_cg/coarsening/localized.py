@@ -154,7 +154,7 @@ class Localized(Coarsener):
         K0 = hierarchy.levels[0].operator
         KP = K0.matmult(P)  # the certificate's residual R = (K^0 P)_f too
         try:
-            K = K0.galerkin(P, KP, hierarchy.levels[0].dof)
+            K = K0.galerkin(P, KP, hierarchy.levels[0].dof, hierarchy.layout.row_tiles(hierarchy, m))
             if not self.certify:
                 return K, {"error_bound": float("nan")}
             free = free_mask(hierarchy, m)

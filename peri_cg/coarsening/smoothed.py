@@ -57,7 +57,7 @@ class Smoothed(Coarsener):
         K0 = hierarchy.levels[0].operator
         P, omega = smoothed_prolongation(K0, hierarchy.layout.first_guess(hierarchy, m), free_mask(hierarchy, m),
                                          self.sweeps)
-        K = K0.galerkin(P, block_size=hierarchy.levels[0].dof)
+        K = K0.galerkin(P, block_size=hierarchy.levels[0].dof, tiles=hierarchy.layout.row_tiles(hierarchy, m))
         self.built += [P, K]
         stats = {"error_bound": float("nan"), "omega": omega, "sweeps": self.sweeps, "nonzeros_P": P.nonzeros}
         return LevelBuild(K, SparseTransfer(P, 0, m), stats)

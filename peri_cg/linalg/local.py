@@ -81,16 +81,23 @@ class SparseOperator(LevelOperator):
     def diagonal_scale(self, left: np.ndarray) -> SparseOperator:
         return SparseOperator(sp.diags(np.asarray(left, dtype=float)) @ self.array)
 
-    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None, block_size: int = 1) -> LevelOperator:
-        """With `block_size` (the DOFs per node) > 1 the product P^T (K P) runs on scipy's block CSR
-        (dense node-by-node blocks: 1.2x faster than CSR for a level-1 Galerkin product of the
-        seed's bar at radius 4 and 8, the same entries to 2e-15; benchmarks/bench_galerkin.py)."""
+    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None, block_size: int = 1,
+                 tiles: np.ndarray | None = None) -> LevelOperator:
+        """P^T (K P), symmetrized. With `tiles` (a label per row: rows close in space share one)
+        and a coarse level whose dense K^m fits DENSE_GALERKIN_BYTES, by dense GEMMs over the
+        tiles (`tiled_galerkin`: 2.9x faster than block CSR on the seed's bar at radius 7);
+        otherwise with `block_size` (the DOFs per node) > 1 on scipy's block CSR (dense node-by-node
+        blocks: 1.2x faster than CSR at radius 4 and 8); the same entries to 2e-15
+        (benchmarks/bench_galerkin.py)."""
         if not isinstance(P, SparseOperator):
             return dense_galerkin(self, P)
         KP = self.array @ P.array if KP is None else KP.array
-        if block_size > 1 and P.shape[0] % block_size == 0 and P.shape[1] % block_size == 0:
+        if tiles is not None and 8.0 * P.shape[1] ** 2 <= DENSE_GALERKIN_BYTES:
+            G = sp.csr_matrix(tiled_galerkin(sp.csr_matrix(P.array), sp.csr_matrix(KP), tiles))
+        elif block_size > 1 and P.shape[0] % block_size == 0 and P.shape[1] % block_size == 0:
             blocks = (block_size, block_size)
             G = sp.csr_matrix(P.array.T.tobsr(blocks) @ sp.csr_matrix(KP).tobsr(blocks))
+            G.eliminate_zeros()  # the zeros inside node blocks: the same entries as the CSR product
         else:
             G = sp.csr_matrix(P.array.T @ KP)
         return SparseOperator(0.5 * (G + G.T))
@@ -194,7 +201,8 @@ class DenseOperator(LevelOperator):
     def scaled_abs_row_sums(self, scale: np.ndarray) -> np.ndarray:
         return scale * (np.abs(self.array) @ scale)
 
-    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None, block_size: int = 1) -> DenseOperator:
+    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None, block_size: int = 1,
+                 tiles: np.ndarray | None = None) -> DenseOperator:
         return dense_galerkin(self, P)
 
     def factor(self, prefix: str = "refine_", comm=None):
@@ -224,3 +232,32 @@ def dense_galerkin(K: LevelOperator, P: LevelOperator) -> DenseOperator:
     S = P.to_dense()
     G = S.T @ (K @ S)
     return DenseOperator(0.5 * (G + G.T))
+
+
+DENSE_GALERKIN_BYTES = 2**28  # a coarse level up to this dense size (5,792 DOFs) may be formed dense by tiles
+
+
+def tiled_galerkin(P: sp.csr_matrix, KP: sp.csr_matrix, tiles: np.ndarray) -> np.ndarray:
+    """P^T (K P) as a dense array, by one dense GEMM per tile of rows: the rows of a tile (of
+    points close in space) touch few columns of P and of K P, so their blocks are dense and small
+    and the product runs at BLAS-3 speed; each tile's block is added into the result where its
+    columns are. The tiles' size is the caller's (the localized method: 8 coarse cells)."""
+    order = np.argsort(tiles, kind="stable")
+    edges = np.flatnonzero(np.r_[True, np.diff(tiles[order]) != 0, True])
+    P, KP = P[order], KP[order]
+    G = np.zeros((P.shape[1], KP.shape[1]))
+    for first, stop in zip(edges[:-1], edges[1:]):
+        (a_cols, A), (b_cols, B) = (_dense_rows(M, first, stop) for M in (P, KP))
+        if len(a_cols) and len(b_cols):
+            G[np.ix_(a_cols, b_cols)] += A.T @ B
+    return G
+
+
+def _dense_rows(M: sp.csr_matrix, first: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+    """(the columns rows first..stop-1 of CSR M touch, those rows dense on them)."""
+    lo, hi = M.indptr[first], M.indptr[stop]
+    columns, position = np.unique(M.indices[lo:hi], return_inverse=True)
+    out = np.zeros((stop - first, len(columns)))
+    out[np.repeat(np.arange(stop - first), np.diff(M.indptr[first:stop + 1])), position] = M.data[lo:hi]
+    return columns, out
+

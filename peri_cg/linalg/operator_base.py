@@ -27,8 +27,10 @@ The kernels of the coarsening methods (each returns a new operator of the same b
     matmult(B), transpose_matmult(B)   K B and K^T B
     add(B, alpha)          K + alpha B
     diagonal_scale(left)   diag(left) K;   scaled(d): diag(d) K diag(d)
-    galerkin(P, KP=None, block_size=1)  (P^T K P + (P^T K P)^T) / 2: THE Galerkin product of the
-                           package (KP: K P if the caller has it already; block_size: DOFs per node)
+    galerkin(P, KP=None, block_size=1, tiles=None)  (P^T K P + (P^T K P)^T) / 2: THE Galerkin
+                           product of the package (KP: K P if the caller has it already;
+                           block_size: DOFs per node; tiles: a label per row, rows close in space
+                           sharing one, for a backend that forms it by dense tiles)
     scaled_abs_row_sums(s) s_i sum_j |K_ij| s_j as an (n,) ndarray (Gershgorin bounds)
     norm_upper(rows)       an upper bound of ||K[rows]||_2 (rows: a boolean mask; None: all)
     norm_inf()             max_i sum_j |K_ij|
@@ -79,7 +81,8 @@ class LevelOperator:
         product; where np.longdouble is double the same holds."""
         return np.asarray(self @ x, dtype=np.longdouble)
 
-    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None, block_size: int = 1) -> LevelOperator:
+    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None, block_size: int = 1,
+                 tiles: np.ndarray | None = None) -> LevelOperator:
         """Symmetric P^T K P (each backend: linalg/local.py, linalg/petsc_operator.py); `block_size`:
         the DOFs per node, for a backend whose kernel uses node blocks."""
         raise NotImplementedError

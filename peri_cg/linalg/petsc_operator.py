@@ -157,7 +157,8 @@ class PetscOperator(LevelOperator):
             B.diagonalScale(L=v)
         return PetscOperator(B)
 
-    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None, block_size: int = 1) -> LevelOperator:
+    def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None, block_size: int = 1,
+                 tiles: np.ndarray | None = None) -> LevelOperator:
         """MatTransposeMatMult with a given K P (the localized certificate's residual), else MatPtAP
         (1.56 / 1.14 s on 1 / 2 ranks against 1.85 / 1.81 s for the pair on a 410k-DOF plate, and
         less memory on 2 ranks, measured); then the symmetric copy (petsc.symmetric_copy)."""
