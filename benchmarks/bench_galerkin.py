@@ -1,6 +1,7 @@
 """The level-1 Galerkin product P^T (K^0 P) of the seed's bar: scipy CSR, block CSR (BSR) and dense tiles.
 
     .venv/bin/python benchmarks/bench_galerkin.py [--radii 4 8] [--repeat 3]
+    .venv/bin/python benchmarks/bench_galerkin.py --radii 7 --tile-sizes 4 6 8 12      (the tiles' size)
 
 The seed's bar (4 x 1, h = 0.025: 6400 nodes, 12,800 DOFs, bond-based, plane stress), level 1
 of the localized method at each radius: P is built once, then K P and P^T (K P) are timed with
@@ -19,6 +20,7 @@ import petsc4py
 parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("--radii", type=int, nargs="+", default=[4, 8])
 parser.add_argument("--repeat", type=int, default=3)
+parser.add_argument("--tile-sizes", type=int, nargs="*", default=[], help="also time tiles of these many coarse cells")
 args, petsc_args = parser.parse_known_args()
 petsc4py.init([sys.argv[0]] + petsc_args)
 
@@ -65,6 +67,12 @@ def main():
         difference = max(abs(G - Gb.tocsr()).max(), abs(G - Gt).max()) / abs(G).max()
         print(f"| {radius} | {P.nnz} | {G.nnz} | {csr:.2f} | {bsr:.2f} | {tiled:.2f} | {csr / bsr:.2f} | "
               f"{csr / tiled:.2f} | {difference:.1e} |")
+        for size in args.tile_sizes:
+            cells = np.floor((body.points - body.points.min(axis=0)) / (size * 2 * h)).astype(np.int64)
+            labels = np.repeat(np.ravel_multi_index(cells.T, cells.max(axis=0) + 1), 2)
+            with threadpool_limits(1):
+                seconds, _ = best(lambda: tiled_galerkin(P, sp.csr_matrix(K @ P), labels), args.repeat)
+            print(f"  tiles of {size} x {size} coarse cells: {seconds:.2f} s")
         hierarchy.close()
 
 

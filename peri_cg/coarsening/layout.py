@@ -20,6 +20,8 @@ it has:
     prolongation(patches, Q)      P = P_0 + Q as an operator, from the patches' correctors Q: the
                                   owned rows stay, Q's rows at ghost nodes go to their owners
                                   and are added there
+    row_tiles(hierarchy, m)       a label per level-0 DOF for the Galerkin product by dense tiles
+                                  (replicated), or None (distributed: PETSc's product)
 
 On one rank, the distributed layout computes the replicated one's numbers (to round-off:
 tests/test_distributed_levels.py), with each backend's fastest kernels.
@@ -102,8 +104,8 @@ class Replicated:
 
     def row_tiles(self, hierarchy, m: int) -> np.ndarray:
         """A label per level-0 DOF: the square (cube) of TILE level-m cells its node lies in, for
-        the Galerkin product by dense tiles (linalg/local.tiled_galerkin; 8 cells: 2.14 s against
-        2.5-3.1 s for 4-6 and 2.25 for 12 at radius 7 on the seed's bar, measured)."""
+        the Galerkin product by dense tiles (linalg/local.tiled_galerkin; 8 cells: 2.65 s against
+        3.56 s for 4, 2.68 for 6 and 2.40 for 12 at radius 7 on the seed's bar, docs/performance.md)."""
         body, dof = hierarchy.body, hierarchy.levels[0].dof
         cells = np.floor((body.points - body.points.min(axis=0)) / (TILE * body.h * 2**m)).astype(np.int64)
         label = np.ravel_multi_index(cells.T, cells.max(axis=0) + 1)
