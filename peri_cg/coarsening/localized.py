@@ -50,8 +50,8 @@ from threadpoolctl import threadpool_limits
 
 from peri_cg.coarsening.base import Coarsener, LevelBuild, SparseTransfer, from_level_0, transfer_from_cache
 from peri_cg.coarsening.layout import free_mask
-from peri_cg.coarsening.patches import (BATCH_ENTRIES, DENSE_PATCH, PatchFactors, assemble_triplets, cell_keys,
-                                        gather_rows, row_entries)
+from peri_cg.coarsening.patches import (BATCH_ENTRIES, DENSE_PATCH, PatchFactors, add_partial, assemble_triplets,
+                                        cell_keys, gather_rows, row_entries)
 from peri_cg.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -304,17 +304,6 @@ class Builder:
         finally:
             position[dofs] = -1
         return out
-
-
-def add_partial(sums: list, M: sp.csr_matrix) -> None:
-    """Push M onto a stack of partial sums, merging the top two while the lower is no more than
-    twice the upper's size: the sizes fall geometrically down the stack (memory within a few
-    times the total's), and each entry is copied O(log batches) times instead of once per batch
-    (adding each batch to the whole sum so far was 0.8 s of a 15 s level build on the seed's bar)."""
-    sums.append(M)
-    while len(sums) >= 2 and sums[-2].nnz <= 2 * sums[-1].nnz:
-        upper = sums.pop()
-        sums[-1] = sp.csr_matrix(sums[-1] + upper)
 
 
 def work_error_interval(K0, P, K, free: np.ndarray, u: np.ndarray, lam_min: float, steps: int = 5,

@@ -73,3 +73,14 @@ def assemble_triplets(batch, shape) -> sp.csr_matrix:
     cols = np.concatenate([np.tile(c, len(p)) for p, c, _ in batch])
     vals = np.concatenate([Y.ravel() for _, _, Y in batch])
     return sp.csr_matrix((vals, (rows, cols)), shape=shape)
+
+
+def add_partial(sums: list, M: sp.csr_matrix) -> None:
+    """Push M onto a stack of partial sums, merging the top two while the lower is no more than
+    twice the upper's size: the sizes fall geometrically down the stack (memory within a few
+    times the total's), and each entry is copied O(log batches) times instead of once per batch
+    (adding each batch to the whole sum so far was 0.8 s of a 15 s level build on the seed's bar)."""
+    sums.append(M)
+    while len(sums) >= 2 and sums[-2].nnz <= 2 * sums[-1].nnz:
+        upper = sums.pop()
+        sums[-1] = sp.csr_matrix(sums[-1] + upper)

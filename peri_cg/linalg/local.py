@@ -92,7 +92,7 @@ class SparseOperator(LevelOperator):
         if not isinstance(P, SparseOperator):
             return dense_galerkin(self, P)
         KP = self.array @ P.array if KP is None else KP.array
-        if tiles is not None and 8.0 * P.shape[1] ** 2 <= DENSE_GALERKIN_BYTES:
+        if tiles is not None and P.array.nnz >= TILED_FROM and 8.0 * P.shape[1] ** 2 <= DENSE_GALERKIN_BYTES:
             G = sp.csr_matrix(tiled_galerkin(sp.csr_matrix(P.array), sp.csr_matrix(KP), tiles))
         elif block_size > 1 and P.shape[0] % block_size == 0 and P.shape[1] % block_size == 0:
             blocks = (block_size, block_size)
@@ -235,6 +235,11 @@ def dense_galerkin(K: LevelOperator, P: LevelOperator) -> DenseOperator:
 
 
 DENSE_GALERKIN_BYTES = 2**28  # a coarse level up to this dense size (5,792 DOFs) may be formed dense by tiles
+# ... and only from this many nonzeros of P (the seed's bar at radius 4 has 2.7 M), where the product
+# is most of a level's build: the tiles sum in another order than PETSc's product, and a small
+# level's smallest eigenvalues then agree with the distributed route's to about 1e-12 of lambda_max,
+# not closer (tests/test_stages.py compares them at 1e-12 on a small plate).
+TILED_FROM = 1_000_000
 
 
 def tiled_galerkin(P: sp.csr_matrix, KP: sp.csr_matrix, tiles: np.ndarray) -> np.ndarray:
