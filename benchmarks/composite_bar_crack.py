@@ -16,13 +16,10 @@ import os
 import sys
 
 import petsc4py
+from _bar_options import add_bar_options
 
 parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-parser.add_argument("--spacing", type=float, default=0.025)
-parser.add_argument("--levels", type=int, default=3)
-parser.add_argument("--contrast", type=float, default=10.0)
-parser.add_argument("--schur-from", default="level_0", choices=["level_0", "previous_level"],
-                    help="the exact method's schur_from: every level condensed from level 0 or from the previous level")
+add_bar_options(parser)
 parser.add_argument("--out", default="out/composite_bar_crack")
 args, petsc_args = parser.parse_known_args()
 petsc4py.init([sys.argv[0]] + petsc_args)

@@ -285,7 +285,7 @@ def test_the_load_error_interval_brackets_the_exact_work_error(radius, PETSc):
     displacement u, lower <= u^T (K^m - K*) u / u^T K^m u <= upper, the interval within 10 % of
     its lower end, on a cracked composite plate whose error falls by orders with the radius."""
     from peri_cg.coarsening.layout import free_mask
-    from peri_cg.coarsening.localized import work_error_interval
+    from peri_cg.coarsening.certificates import work_error_interval
 
     plate = pc.grid([1.6, 0.8], 0.05).with_materials([(pc.Box([0, 0.3], [1.6, 0.5]), 1)])
     bonds = pc.cut(plate, pc.find_bonds(plate, 0.15075), [pc.SegmentCrack([0.8, 0.0], [0.8, 0.35])])
@@ -302,3 +302,19 @@ def test_the_load_error_interval_brackets_the_exact_work_error(radius, PETSc):
                                        level.stats["lambda_min_ff"])
     assert lower <= truth * (1 + 1e-9) and truth <= upper, (lower, truth, upper)
     assert upper - lower <= 0.1 * lower + 1e-12, (lower, upper)
+
+
+def test_a_zero_coarse_solution_has_no_load_error(PETSc):
+    """With no load the coarse solution is zero and so is its work error: the interval is [0, 0]
+    (a tolerance search would otherwise chase an undefined 0/0 to the largest radius)."""
+    from peri_cg.coarsening.layout import free_mask
+    from peri_cg.coarsening.certificates import work_error_interval
+
+    body = pc.grid([1.6, 0.8], 0.1)
+    bonds = pc.find_bonds(body, 0.3015)
+    law = pc.BondBased(youngs_modulus=1.0)
+    h = coarsen(body, pc.stiffness(body, bonds, law), 2, 1, clamped(body), "localized", radius=1,
+                parts=stiffness_parts(body, bonds, law))
+    level = h[1]
+    assert work_error_interval(h[0].operator, level.transfer.P, level.operator, free_mask(h, 1),
+                               np.zeros(level.n_dofs), level.stats["lambda_min_ff"]) == (0.0, 0.0)

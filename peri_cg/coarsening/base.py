@@ -206,7 +206,8 @@ def from_level_0(hierarchy, fine: int, coarse: int) -> SparseTransfer:
 
 
 def dense_galerkin(S: np.ndarray, A: LevelOperator) -> LevelOperator:
-    """S^T A S for a dense S (A any operator): the operator's own Galerkin product."""
+    """S^T A S for a transfer kept as a dense S (exact, implicit; A any operator): the operator's
+    own Galerkin product."""
     from peri_cg.linalg.operator import DenseOperator
 
     return as_operator(A).galerkin(DenseOperator(S))

@@ -134,6 +134,8 @@ class Hierarchy:
         # The coarse solution of the user's loads on a level (a Level in, its DOF vector out), when
         # there is a problem: a method whose tolerance targets the loads' error solves with it.
         self.load_solution: Callable[[Level], np.ndarray] | None = None
+        # What a method computes once per level of this hierarchy (e.g. a certified lambda_min(K_ff)).
+        self.memo: dict = {}
         self.levels = levels
         self.method = method
         self.comm = comm

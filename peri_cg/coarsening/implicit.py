@@ -16,11 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from peri_cg.coarsening.base import Coarsener, LevelBuild
+from peri_cg.coarsening.base import Coarsener, LevelBuild, dense_galerkin
 from peri_cg.coarsening.localized import Localized
 from peri_cg.errors import InputError
 from peri_cg.linalg.implicit import ImplicitSchur
-from peri_cg.linalg.operator import DenseOperator, as_operator
 
 
 class Implicit(Coarsener):
@@ -116,4 +115,4 @@ class ImplicitTransfer:
         return out
 
     def galerkin(self, A):
-        return as_operator(A).galerkin(DenseOperator(self.matrix()))
+        return dense_galerkin(self.matrix(), A)

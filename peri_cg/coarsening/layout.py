@@ -52,8 +52,8 @@ class Patches:
     """One process's share of a localized level: `K` the level-0 stiffness on its nodes (scipy;
     exact on every patch), `points` their coordinates, `kept` the local positions of retained DOFs,
     `P0` the first guess's local rows (columns: the level-m DOFs), `parts` the terms whose
-    correctors it computes, `owned` the local DOF rows it owns (the first ones), `nodes` the
-    global index of each local node."""
+    correctors it computes, `owned` the local DOF rows it owns (the first ones), `local` the
+    rank's local model (model/partition.py) on the distributed layout, None on the replicated."""
 
     K: sp.csr_matrix
     points: np.ndarray
@@ -61,7 +61,7 @@ class Patches:
     P0: sp.csr_matrix
     parts: StiffnessParts
     owned: int
-    nodes: np.ndarray
+    local: partition.LocalModel | None = None
 
 
 def free_mask(hierarchy, m: int) -> np.ndarray:
@@ -78,26 +78,29 @@ class Replicated:
     name = "replicated"
 
     def __init__(self):
-        self._patches: dict[int, Patches] = {}
+        self._last: tuple[int, Patches] | None = None  # the last level's patches (the same for every radius)
 
     def first_guess(self, hierarchy, m: int) -> SparseOperator:
-        return SparseOperator(self.patches(hierarchy, m).P0)
+        return SparseOperator(self._whole_body(hierarchy, m).P0)
 
-    def patches(self, hierarchy, m: int, radius: int | None = None, group: int | None = None) -> Patches:
-        """The whole body (every group is this process's); the same for every radius (kept per level)."""
-        if m not in self._patches:
+    def patches(self, hierarchy, m: int, radius: int, group: int) -> Patches:
+        """The whole body, every group this process's: the same for every radius."""
+        if hierarchy.parts is None:
+            raise InputError("the localized method needs the stiffness in rank-one parts: pass "
+                             "parts=model.assembly.stiffness_parts(body, bonds, laws) to coarsen")
+        patches = self._whole_body(hierarchy, m)
+        patches.parts = hierarchy.parts  # a cached hierarchy may be given its parts after it was made
+        return patches
+
+    def _whole_body(self, hierarchy, m: int) -> Patches:
+        if self._last is None or self._last[0] != m:
             level0, coarse, body = hierarchy.levels[0], hierarchy.levels[m], hierarchy.body
             kept = level0.dofs(coarse.nodes)
             P0 = first_guess(body.points[coarse.nodes], body.points, kept, np.arange(len(kept)), level0.dof,
                              TIE * body.h)
-            self._patches = {m: Patches(sp.csr_matrix(level0.operator.array), body.points, kept, P0, hierarchy.parts,
-                                        level0.n_dofs, np.arange(body.n_nodes))}
-        patches = self._patches[m]
-        if radius is not None and hierarchy.parts is None:
-            raise InputError("the localized method needs the stiffness in rank-one parts: pass "
-                             "parts=model.assembly.stiffness_parts(body, bonds, laws) to coarsen")
-        patches.parts = hierarchy.parts
-        return patches
+            self._last = (m, Patches(sp.csr_matrix(level0.operator.array), body.points, kept, P0, hierarchy.parts,
+                                     level0.n_dofs))
+        return self._last[1]
 
     def prolongation(self, patches: Patches, Q: sp.csr_matrix) -> SparseOperator:
         return SparseOperator(patches.P0 + Q)
@@ -112,7 +115,7 @@ class Replicated:
         return np.repeat(label, dof)
 
     def release(self):
-        self._patches = {}
+        self._last = None
 
 
 class Distributed:
@@ -148,11 +151,9 @@ class Distributed:
             parts = StiffnessParts(parts.H[mine], parts.s[mine], parts.centres[mine])
             kept, kept_columns = retained_rows(nodes, local.nodes, body.n_nodes, dof)
             P0 = with_identity_rows(local_weights(body, nodes, local.body.points, m), kept, kept_columns, dof)
-            return Patches(K_local, local.body.points, kept, P0, parts, local.n_owned * dof, local.nodes)
+            return Patches(K_local, local.body.points, kept, P0, parts, local.n_owned * dof, local)
 
-        patches = petsc.on_every_rank(self.comm, build)
-        patches.local = local
-        return patches
+        return petsc.on_every_rank(self.comm, build)
 
     def row_tiles(self, hierarchy, m: int) -> None:
         """None: the distributed Galerkin product is PETSc's."""

@@ -49,6 +49,7 @@ from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from peri_cg.coarsening.base import Coarsener, LevelBuild, SparseTransfer, from_level_0, transfer_from_cache
+from peri_cg.coarsening.certificates import ROUNDOFF, beyond_first_order, certificate, work_error_interval
 from peri_cg.coarsening.layout import free_mask
 from peri_cg.coarsening.patches import (BATCH_ENTRIES, DENSE_PATCH, PatchFactors, add_partial, assemble_triplets,
                                         cell_keys, gather_rows, row_entries)
@@ -58,9 +59,6 @@ log = logging.getLogger(__name__)
 DEFAULT_RADIUS = 4
 MAX_RADIUS = 16
 DECAY = 0.15  # the bound's decay per cell of radius, before two radii are measured (plates: 0.12-0.15)
-# Added to the relative bound: the round-off of forming P^T K P (a patch that covers the whole
-# body gives the exact level, whose computed error is this size, not the residual's square).
-ROUNDOFF = 100 * np.finfo(float).eps
 
 
 class Localized(Coarsener):
@@ -98,8 +96,7 @@ class Localized(Coarsener):
         self.operator_tolerance = None if operator_tolerance is None else float(operator_tolerance)
         self.group = None if group is None else int(group)
         self.certify = bool(certify) or self.tolerance is not None or self.operator_tolerance is not None
-        self._builder = (None, None)  # (a layout's patches, their Builder): reused while the patches are
-        self._lambda_min: dict[int, float] = {}
+        self._builder = (None, None)  # (a layout's patches, their Builder): reused by the tries of one build
 
     def build(self, hierarchy, m: int) -> LevelBuild:
         """Level m at the fixed radius, or at the smallest radius whose bound meets the tolerance:
@@ -126,6 +123,7 @@ class Localized(Coarsener):
                                           key="load_error_bound" if loads else "error_bound")
             stats["tolerance_target"] = ("the scene's loads" if loads else "any load (operator bound)" if
                                          self.tolerance is None else "any load (operator bound: no loads to solve)")
+        self._builder = (None, None)  # its factorizations served this level's tries; free them
         self.built += [P, K]
         return LevelBuild(K, SparseTransfer(P, 0, m), stats)
 
@@ -165,14 +163,16 @@ class Localized(Coarsener):
         return K, dict(certificate(norm_R, self.lambda_min(hierarchy, m, free), top), lambda_max=top)
 
     def lambda_min(self, hierarchy, m: int, free: np.ndarray) -> float:
-        """Certified lower bound of lambda_min(K_ff), once per level (it does not depend on P)."""
-        if m not in self._lambda_min:
+        """Certified lower bound of lambda_min(K_ff), once per level of a hierarchy (it does not
+        depend on P; kept in `hierarchy.memo`, not in the method, which may serve several)."""
+        key = ("lambda_min_ff", m)
+        if key not in hierarchy.memo:
             K_ff = hierarchy.levels[0].operator.block(np.flatnonzero(free), np.flatnonzero(free))
             try:
-                self._lambda_min[m] = K_ff.certified_lambda_min()
+                hierarchy.memo[key] = K_ff.certified_lambda_min()
             finally:
                 K_ff.destroy()
-        return self._lambda_min[m]
+        return hierarchy.memo[key]
 
     def estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
         """Sparse: a coarse row couples the nodes within about 2 (radius + 1) coarse cells, P's rows
@@ -306,56 +306,6 @@ class Builder:
         return out
 
 
-def work_error_interval(K0, P, K, free: np.ndarray, u: np.ndarray, lam_min: float, steps: int = 5,
-                        gap: float = 0.1, max_steps: int = 100):
-    """[lower, upper] of the relative work error u^T (K^m - K*) u / u^T K^m u of a coarse solution
-    u on the level K^m = P^T K^0 P. The error is b^T K_ff^-1 b with b = R u = (K^0 P u)_f (module
-    docstring); k Jacobi-PCG steps on K_ff x = b from 0 give b^T x_k <= b^T K_ff^-1 b <=
-    b^T x_k + ||r_k||^2 / lambda_min(K_ff) (Galerkin: the energy error of x_k is r_k^T K_ff^-1 r_k),
-    with the certified lower bound `lam_min`: at least `steps` steps, and more (up to `max_steps`)
-    until the interval's width is within `gap` of its lower end (5 steps bracketed the seed's bar's
-    level 1 to 1 %; its level 3 needed more: docs/performance.md). At the level's own solution u in
-    place of the exact level's u*: first-order accurate (`work_error_bound`). Any backend
-    (operator products only)."""
-    u = np.asarray(u, dtype=float).ravel()
-    b = (K0 @ (P @ u))[free]
-    work = float(u @ (K @ u))
-    if not work > 0:
-        return float("inf"), float("inf")
-    index = np.flatnonzero(free)
-    K_ff = K0.block(index, index)
-    try:
-        d = K_ff.diagonal()
-        x, r = np.zeros_like(b), b.copy()
-        z = r / d
-        p, rz = z.copy(), float(r @ z)
-        for k in range(max_steps if rz > 0 else 0):
-            if k >= steps and float(r @ r) / lam_min <= gap * float(b @ x):
-                break
-            Ap = K_ff @ p
-            alpha = rz / float(p @ Ap)
-            x += alpha * p
-            r -= alpha * Ap
-            z = r / d
-            rz, previous = float(r @ z), rz
-            p = z + (rz / previous) * p
-    finally:
-        K_ff.destroy()
-    lower = float(b @ x)
-    return lower / work, (lower + float(r @ r) / lam_min) / work + ROUNDOFF
-
-
-def beyond_first_order(upper: float) -> float:
-    """The work error of the exact level's solution u* from the interval's upper end e at the
-    level's own solution u^m: with Delta the end-force work error, e(u^m) <= Delta <= e(u*) <=
-    e(u^m) / (1 - sqrt(rho))^2, rho the largest relative error of K^m on the free coarse DOFs
-    (Galerkin orthogonality of u^m); with rho taken as e itself (the error in the direction of the
-    solution, a lower bound of rho) this is an estimate, not a proof: e (1 + 2 sqrt(e) + ...). It
-    kept the measured end-force error below it where the interval alone did not (a plate at
-    radius 1: 5.5e-3 measured, 5.4e-3 the upper end, 6.3e-3 this)."""
-    return upper / (1.0 - np.sqrt(upper)) ** 2 if upper < 1 else float("inf")
-
-
 def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "error_bound"):
     """The smallest tried radius whose bound meets `tolerance` (or MAX_RADIUS): radius 2, then the
     radius predicted from the bound's decay (DECAY per cell at first, then as measured).
@@ -384,14 +334,3 @@ def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "e
         log.warning("level %d: error bound %.1e above the tolerance %.0e at the largest radius %d",
                     m, stats[key], tolerance, radius)
     return built, dict(stats, radii_tried=sorted(bounds))
-
-
-def certificate(norm_R: float, lam_min: float, top: float) -> dict:
-    """The level's bounds (module docstring) from an upper bound of ||R||_2, a certified lower
-    bound of lambda_min(K_ff) and a lower bound `top` of lambda_max(K^m): ||K^m - K*||_2 <=
-    norm_R^2 / lam_min = absolute, and ||K*|| >= top - absolute."""
-    absolute = norm_R**2 / lam_min
-    relative = absolute / (top - absolute) + ROUNDOFF if top > absolute else float("inf")
-    return {"error_bound": float(relative), "error_bound_absolute": float(absolute),
-            "transfer_bound": float(norm_R / lam_min), "lambda_min_ff": float(lam_min),
-            "residual_norm": float(norm_R)}

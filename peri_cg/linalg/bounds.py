@@ -15,15 +15,20 @@ import scipy.sparse as sp
 from peri_cg.errors import NumericalError
 
 
-def norm_upper(R: sp.spmatrix) -> float:
+def norm_upper(R: sp.spmatrix, comm=None) -> float:
     """An upper bound of ||R||_2 in O(nnz): the smaller of ||R||_F and sqrt(||R||_1 ||R||_inf)
     (Hoelder; ||R^T R||_inf, a tighter bound, costs the product R^T R: 10 s of a 28 s level build
-    at radius 4 on the seed's bar)."""
-    if R.nnz == 0:
-        return 0.0
-    absR = abs(R)
-    one, inf = float(absR.sum(axis=0).max()), float(absR.sum(axis=1).max())
-    return min(float(np.sqrt((R.data**2).sum())), float(np.sqrt(one * inf)))
+    at radius 4 on the seed's bar). With `comm` (mpi4py), R is this rank's rows of a matrix split
+    by rows across it (global columns), and the norms are reduced over the ranks."""
+    from mpi4py import MPI
+
+    comm = comm or MPI.COMM_SELF
+    absR = abs(sp.csr_matrix(R))
+    squares = comm.allreduce(float((absR.data**2).sum()))
+    inf = comm.allreduce(float(absR.sum(axis=1).max()) if absR.shape[0] else 0.0, op=MPI.MAX)
+    columns = np.asarray(absR.sum(axis=0), dtype=float).ravel()
+    comm.Allreduce(MPI.IN_PLACE, columns)
+    return min(float(np.sqrt(squares)), float(np.sqrt(columns.max(initial=0.0) * inf)))
 
 
 def certified_lambda_min(A: sp.spmatrix) -> float:

@@ -83,12 +83,12 @@ class SparseOperator(LevelOperator):
 
     def galerkin(self, P: LevelOperator, KP: LevelOperator | None = None, block_size: int = 1,
                  tiles: np.ndarray | None = None) -> LevelOperator:
-        """P^T (K P), symmetrized. With `tiles` (a label per row: rows close in space share one)
-        and a coarse level whose dense K^m fits DENSE_GALERKIN_BYTES, by dense GEMMs over the
-        tiles (`tiled_galerkin`: 2.9x faster than block CSR on the seed's bar at radius 7);
-        otherwise with `block_size` (the DOFs per node) > 1 on scipy's block CSR (dense node-by-node
-        blocks: 1.2x faster than CSR at radius 4 and 8); the same entries to 2e-15
-        (benchmarks/bench_galerkin.py)."""
+        """P^T (K P), symmetrized. With `tiles` (a label per row: rows close in space share one),
+        P of at least TILED_FROM nonzeros and a coarse level whose dense K^m fits
+        DENSE_GALERKIN_BYTES, by dense GEMMs over the tiles (`tiled_galerkin`: 3.9x faster than CSR
+        on the seed's bar at radius 8); otherwise with `block_size` (the DOFs per node) > 1 on
+        scipy's block CSR (dense node-by-node blocks: 1.2-1.3x faster than CSR); the same entries
+        to 3e-15 (benchmarks/bench_galerkin.py, docs/performance.md)."""
         if not isinstance(P, SparseOperator):
             return dense_galerkin(self, P)
         KP = self.array @ P.array if KP is None else KP.array

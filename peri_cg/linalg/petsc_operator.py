@@ -96,10 +96,7 @@ class PetscOperator(LevelOperator):
         precision (as SparseOperator does), and the rows are gathered."""
         if self.mat.getType() not in ("seqaij", "mpiaij"):
             return super().extended_product(x)
-        first, stop = self.mat.getOwnershipRange()
-        indptr, indices, data = self.mat.getValuesCSR()  # this rank's rows, global columns
-        rows = SparseOperator(sp.csr_matrix((data, indices, indptr), shape=(stop - first, self.shape[1])))
-        part = rows.extended_product(x)
+        part = SparseOperator(self._own_rows()[1]).extended_product(x)
         comm = self.mat.getComm()
         return part if comm.getSize() == 1 else np.concatenate(comm.tompi4py().allgather(part))
 
@@ -168,41 +165,34 @@ class PetscOperator(LevelOperator):
         return PetscOperator(pp.symmetric_copy(G))
 
     def scaled_abs_row_sums(self, scale: np.ndarray) -> np.ndarray:
-        from petsc4py import PETSc
-
-        indptr, indices, values = self.mat.getValuesCSR()
-        absolute = PETSc.Mat().createAIJ(size=self.mat.getSizes(), csr=(indptr, indices, np.abs(values)),
-                                         comm=self.mat.getComm())
-        with pp.destroying(absolute, *absolute.createVecs()) as (_, right, sums):
-            lo, hi = right.getOwnershipRange()
-            right.setArray(np.asarray(scale, dtype=float)[lo:hi])
-            absolute.mult(right, sums)
-            return np.asarray(scale, dtype=float) * pp.gather_vector(sums)
+        """Each rank its own rows' sums (`scale` is whole on every rank), gathered."""
+        first, rows = self._own_rows()
+        scale = np.asarray(scale, dtype=float)
+        part = scale[first:first + rows.shape[0]] * (abs(rows) @ scale)
+        return np.concatenate(self.mat.getComm().tompi4py().allgather(part))
 
     def norm_upper(self, rows: np.ndarray | None = None) -> float:
         """min(||R||_F, sqrt(||R||_1 ||R||_inf)) of R = K[rows] (bounds.norm_upper), from each
         rank's own rows: no copy of K."""
-        from mpi4py import MPI
+        from peri_cg.linalg.bounds import norm_upper
 
-        indptr, indices, values = self.mat.getValuesCSR()
-        lo, hi = self.mat.getOwnershipRange()
-        local = sp.csr_matrix((np.abs(values), indices, indptr), shape=(hi - lo, self.shape[1]))
+        first, local = self._own_rows()
         if rows is not None:
-            local = sp.csr_matrix(sp.diags(np.asarray(rows, dtype=float)[lo:hi]) @ local)
-        comm = self.mat.getComm().tompi4py()
-        squares = comm.allreduce(float((local.data**2).sum()))
-        inf = comm.allreduce(float(local.sum(axis=1).max()) if local.shape[0] else 0.0, op=MPI.MAX)
-        columns = np.asarray(local.sum(axis=0)).ravel()
-        comm.Allreduce(MPI.IN_PLACE, columns)
-        return float(min(np.sqrt(squares), np.sqrt(float(columns.max(initial=0.0)) * inf)))
+            local = local[np.flatnonzero(np.asarray(rows)[first:first + local.shape[0]])]
+        return norm_upper(local, self.mat.getComm().tompi4py())
 
     def local_entries(self, comm=None, block_size: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """This rank's own rows of the Mat (global indices), without gathering."""
-        first, _ = self.mat.getOwnershipRange()
+        first, rows = self._own_rows()
+        coo = rows.tocoo()
+        keep = coo.data != 0
+        return coo.row[keep] + first, coo.col[keep].astype(np.int64), coo.data[keep]
+
+    def _own_rows(self) -> tuple[int, sp.csr_matrix]:
+        """(the first row this rank owns, its rows as scipy CSR with global columns) of an AIJ Mat."""
+        first, stop = self.mat.getOwnershipRange()
         indptr, indices, data = self.mat.getValuesCSR()
-        rows = first + np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
-        keep = data != 0
-        return rows[keep], indices[keep].astype(np.int64), data[keep]
+        return first, sp.csr_matrix((data, indices, indptr), shape=(stop - first, self.shape[1]))
 
     def norm_inf(self) -> float:
         from petsc4py import PETSc
