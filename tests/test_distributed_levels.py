@@ -311,7 +311,7 @@ def test_the_tolerance_search_chooses_the_serial_radii(PETSc):
     body = disc.body
     bonds = pc.cut(body, pc.find_bonds(body, disc.horizon), disc.cracks)
     serial = coarsen(body, pc.stiffness(body, bonds, disc.materials), disc.dof, 1, keep, method="localized",
-                     tolerance=1e-3, group=1, parts=stiffness_parts(body, bonds, disc.materials))
+                     tolerance=1e-3, group=1, exact_when_dense=False, parts=stiffness_parts(body, bonds, disc.materials))
     with coarsen_distributed(disc, PETSc.COMM_WORLD, 1, keep, group=1, tolerance=1e-3) as dist:
         mine, want = dist[1].stats, serial[1].stats
         assert mine["radii_tried"] == want["radii_tried"] and len(want["radii_tried"]) >= 2

@@ -41,12 +41,12 @@ def clamped(body):
     return np.flatnonzero(body.points[:, 0] < body.points[:, 0].min() + 0.5 * body.h)
 
 
-def pair(case, **options):
+def pair(case, method="localized", **options):
     name, body, bonds, law, dof, levels = case
     K0 = pc.stiffness(body, bonds, law)
     keep = clamped(body)
     exact = coarsen(body, K0, dof, levels, keep)
-    local = coarsen(body, K0, dof, levels, keep, "localized", parts=stiffness_parts(body, bonds, law), **options)
+    local = coarsen(body, K0, dof, levels, keep, method, parts=stiffness_parts(body, bonds, law), **options)
     return exact, local
 
 
@@ -91,7 +91,7 @@ def test_error_falls_with_the_radius(case):
 
 
 def test_tolerance_chooses_a_radius_that_meets_it(case):
-    exact, local = pair(case, tolerance=1e-6)
+    exact, local = pair(case, tolerance=1e-6, exact_when_dense=False)  # the search, not the exact level
     for m in range(1, len(exact)):
         assert local[m].stats["error_bound"] <= 1e-6
         assert relative_error(local, exact, m)[0] <= 1e-6
@@ -159,7 +159,7 @@ def test_a_localized_scene_reports_its_bounds_and_reuses_its_cache(tmp_path, PET
     the same number, and the measured end-force error inside the interval's reach."""
     radii = {}
     for key in ("operator_tolerance", "tolerance"):
-        data = plate_scene(method="localized", **{key: 1e-6})
+        data = plate_scene(method="localized", exact_when_dense=False, **{key: 1e-6})
         first = run_scene(data, tmp_path / key)
         assert first["coarsening"].startswith("method 'localized'")
         for record in first["levels"][1:]:
@@ -178,6 +178,25 @@ def test_a_localized_scene_reports_its_bounds_and_reuses_its_cache(tmp_path, PET
         for a, b in zip(first["levels"], again["levels"]):
             assert a["error_bound"] == b["error_bound"] and a["end_forces"] == b["end_forces"]
     assert all(a <= b for a, b in zip(radii["tolerance"], radii["operator_tolerance"])), radii
+
+
+@pytest.mark.parametrize("method", ["localized", "probing"])
+def test_a_level_the_tolerance_would_make_dense_is_built_exact_and_says_so(tmp_path, method, PETSc):
+    """On a plate narrower than a coarse row's reach at 1e-6, both levels are the exact Schur
+    complement: no error (the invariance of the exact method, to round-off), the report says why,
+    and the cached hierarchy (no P stored: the transfer is the exact one) comes back the same."""
+    data = plate_scene(method=method, tolerance=1e-6)
+    first = run_scene(data, tmp_path)
+    for record in first["levels"][1:]:
+        assert record["error_bound"] == 0.0 and "exact Schur complement" in record["exact_level"], record
+        assert record["rel_end_force_diff"] <= 1e-10 and record["max_rel_displacement_diff"] <= 1e-10, record
+    assert sum("built exact" in note for note in first["notes"]) == 2
+    again = run_scene(data, tmp_path)
+    assert {s["name"]: s["ran"] for s in again["stages"]}["coarsen"] is False
+    for a, b in zip(first["levels"], again["levels"]):
+        assert a["end_forces"] == b["end_forces"] and a["error_bound"] == b["error_bound"]
+    off = run_scene(plate_scene(method=method, tolerance=1e-6, exact_when_dense=False), tmp_path / "off")
+    assert all("exact_level" not in record and record["error_bound"] > 0 for record in off["levels"][1:])
 
 
 def test_a_key_of_another_method_is_a_clear_scene_error():

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 
 def collect(context) -> dict:
     """report.json: the scene, versions, model, stages, levels and what the outputs asked for."""
@@ -13,7 +15,9 @@ def collect(context) -> dict:
 
     scene, model, hierarchy = context.scene, context.model, context.hierarchy
     levels = [level_record(context, lev) for lev in hierarchy.levels]
-    notes = list(context.notes) + denser_notes(levels)
+    break_even(levels)
+    exact = [f"level {r['level']}: built exact: {r['exact_level']}" for r in levels if r.get("exact_level")]
+    notes = list(context.notes) + denser_notes(levels) + exact + break_even_notes(levels)
     return {
         "scene": scene.name, "source": scene.source, "scene_sha256": scene.digest,
         "versions": environment(), "ranks": context.comm.getSize(),
@@ -52,12 +56,48 @@ def level_record(context, lev) -> dict:
               "reused_from_cache": lev.index in context.built_before}
     if lev.built:  # what a tolerance chose, and for what (coarsening/localized.py)
         record.update({key: lev.stats[key] for key in ("radius", "radii_tried", "tolerance_target",
-                                                       "load_error_interval") if key in lev.stats})
+                                                       "load_error_interval", "exact_level", "radius_predicted")
+                       if key in lev.stats})
     level0 = context.hierarchy.levels[0]
     if lev.built and level0.built and level0.nonzeros:
         record["nonzeros_vs_level_0"] = lev.nonzeros / level0.nonzeros
     record.update(context.found.get(lev.index, {}))
     return record
+
+
+def break_even(levels: list[dict]) -> None:
+    """Per solved coarse level, the loads after which it pays as their solver (in each record):
+    level 0 costs F_0 + n s_0 for n loads (its factorization, then a solve each), level m
+    B_m + F_m + n s_m with its build B_m (0 if it came from the cache). `break_even_loads` is the
+    smallest n with level m no dearer (1 if it pays at once), None if its solve is no faster
+    (it never pays as a solver); `factor_entries_vs_level_0` the factors' size against level 0's."""
+    base = next((r for r in levels if r["level"] == 0 and "load_seconds" in r), None)
+    if base is None:
+        return
+    for r in levels:
+        if r["level"] == 0 or "load_seconds" not in r:
+            continue
+        if base["factor_entries"] and r["factor_entries"]:
+            r["factor_entries_vs_level_0"] = r["factor_entries"] / base["factor_entries"]
+        build = 0.0 if r.get("reused_from_cache") else float(r["build_seconds"] or 0.0)
+        extra, saved = build + r["factor_seconds"] - base["factor_seconds"], base["load_seconds"] - r["load_seconds"]
+        r["break_even_loads"] = 1 if extra <= 0 and saved >= 0 else (
+            int(np.ceil(extra / saved)) if saved > 0 else None)
+
+
+def break_even_notes(levels: list[dict]) -> list[str]:
+    notes = []
+    for r in levels:
+        if "break_even_loads" not in r:
+            continue
+        costs = (f"build {r['build_seconds']:.3g} s, factorization {r['factor_seconds']:.3g} s, a load "
+                 f"{r['load_seconds']:.2g} s")
+        n = r["break_even_loads"]
+        notes.append(f"level {r['level']}: " + (f"pays for itself as a solver from {n} loads ({costs}, against level "
+                                                 f"0's factorization and load)" if n is not None else
+                                                 f"never pays as a solver: a load costs no less than on level 0 "
+                                                 f"({costs})"))
+    return notes
 
 
 def denser_notes(levels: list[dict]) -> list[str]:
@@ -82,7 +122,7 @@ def invariance_summary(levels: list[dict], plan) -> dict | None:
 
 def markdown(report: dict) -> str:
     """report.md: error against run time, level by level, then the stages."""
-    sections = (heading, levels_table, end_forces, invariance, refinement, stability, error_vs_runtime,
+    sections = (heading, levels_table, costs_table, end_forces, invariance, refinement, stability, error_vs_runtime,
                 dynamics, warning_items, stages)
     return "\n".join(line for section in sections for line in section(report)) + "\n"
 
@@ -116,6 +156,24 @@ def levels_table(report: dict) -> list[str]:
                      f"{r['build_seconds']:.3f} | {fmt('solve_seconds', '.3f')} | "
                      f"{fmt('max_rel_displacement_diff', '.2e')} | {fmt('rel_end_force_diff', '.2e')} | "
                      f"{format(r['error_bound'], '.1e') if r.get('error_bound') is not None else '-'} |")
+    return lines
+
+
+def costs_table(report: dict) -> list[str]:
+    """What a solve costs on each solved level, and after how many loads a coarse level pays."""
+    rows = [r for r in report["levels"] if "load_seconds" in r]
+    if not rows:
+        return []
+    lines = ["", "What a solve costs (a coarse level pays as the solver of n loads once its build, factorization and n "
+                 "loads cost less than level 0's factorization and n loads):", "",
+             "| level | nonzeros vs level 0 | factor entries | vs level 0 | factorization s | a load s | pays from |",
+             "|---:|---:|---:|---:|---:|---:|---|"]
+    for r in rows:
+        n = r.get("break_even_loads", "-") if r["level"] else "-"
+        lines.append(f"| {r['level']} | {r.get('nonzeros_vs_level_0', 1.0):.2f} | {r['factor_entries']} | "
+                     f"{r.get('factor_entries_vs_level_0', 1.0 if r['level'] == 0 else float('nan')):.2f} | "
+                     f"{r['factor_seconds']:.3g} | {r['load_seconds']:.2g} | "
+                     f"{'never' if n is None else (str(n) + ' loads' if n != '-' else '-')} |")
     return lines
 
 

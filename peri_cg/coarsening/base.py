@@ -160,6 +160,32 @@ class Composed:
         return A
 
 
+class RowsOf:
+    """The rows `rows` (fine DOFs of level 0) of a transfer to level 0: the transfer to a finer
+    level of a method that builds every level from level 0."""
+
+    def __init__(self, transfer, rows: np.ndarray):
+        self.transfer, self.rows_0 = transfer, np.asarray(rows)
+
+    def prolong(self, u_coarse: np.ndarray) -> np.ndarray:
+        return self.transfer.prolong(u_coarse)[self.rows_0]
+
+    def restrict(self, f_fine: np.ndarray) -> np.ndarray:
+        f_fine = np.asarray(f_fine, dtype=float)
+        whole = np.zeros((self.transfer.K.n,) + f_fine.shape[1:])
+        whole[self.rows_0] = f_fine
+        return self.transfer.restrict(whole)
+
+    def matrix(self) -> np.ndarray:
+        return self.transfer.rows(self.rows_0)
+
+    def rows(self, fine_dofs: np.ndarray) -> np.ndarray:
+        return self.transfer.rows(self.rows_0[np.asarray(fine_dofs)])
+
+    def galerkin(self, A: LevelOperator) -> LevelOperator:
+        return dense_galerkin(self.matrix(), A)
+
+
 class SparseTransfer:
     """P (a sparse LevelOperator on any backend) from level `coarse` to level `fine`: the transfer
     of every method that builds a level as P^T K^0 P (localized, smoothed)."""

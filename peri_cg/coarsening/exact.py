@@ -120,7 +120,8 @@ class ExactTransfer:
     @property
     def factor(self):
         if self._factor is None:
-            self.hierarchy.counts["factorizations"] += 1
+            counts = self.hierarchy.counts  # a localized hierarchy's exact levels count too
+            counts["factorizations"] = counts.get("factorizations", 0) + 1
             self._factor = self.K.block(self.free, self.free).factor()
         return self._factor
 
@@ -143,7 +144,7 @@ class ExactTransfer:
         return f_fine[self.kept] - self.K.block(self.kept, self.free) @ y
 
     def matrix(self) -> np.ndarray:
-        self.hierarchy.counts["solution_operators"] += 1
+        self.hierarchy.counts["solution_operators"] = self.hierarchy.counts.get("solution_operators", 0) + 1
         S = np.zeros((self.K.n, len(self.kept)))
         S[self.kept] = np.eye(len(self.kept))
         S[self.free] = -self.factor.solve(self.K.dense_block(self.free, self.kept))

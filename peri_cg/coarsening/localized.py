@@ -35,30 +35,29 @@ process and on any rank count.
 per unit coarse displacement).
 
 The knob: `radius` (in level-m cells) or `tolerance`, a target for `error_bound` from which the
-radius is chosen per level (radius 2, then 4, then the radius predicted from the decay between
-them, growing until the bound meets the target or MAX_RADIUS).
+radius is chosen per level (radius FIRST_RADIUS, then the radius predicted from the decay per cell,
+DECAY until two radii are measured, growing until the bound meets the target or MAX_RADIUS).
 """
 from __future__ import annotations
 
 import logging
-import time
 
 import numpy as np
-import scipy.sparse as sp
 from scipy.spatial import cKDTree
-from threadpoolctl import threadpool_limits
 
-from peri_cg.coarsening.base import Coarsener, LevelBuild, SparseTransfer, from_level_0, transfer_from_cache
-from peri_cg.coarsening.certificates import ROUNDOFF, beyond_first_order, certificate, work_error_interval
+from peri_cg.coarsening.base import Coarsener, LevelBuild, RowsOf, SparseTransfer, from_level_0, transfer_from_cache
+from peri_cg.coarsening.certificates import beyond_first_order, certificate, work_error_interval
+from peri_cg.coarsening.exact import ExactTransfer
 from peri_cg.coarsening.layout import free_mask
-from peri_cg.coarsening.patches import (BATCH_ENTRIES, DENSE_PATCH, PatchFactors, add_partial, assemble_triplets,
-                                        cell_keys, gather_rows, row_entries)
+from peri_cg.coarsening.patches import Builder
 from peri_cg.errors import InputError
 
 log = logging.getLogger(__name__)
 DEFAULT_RADIUS = 4
 MAX_RADIUS = 16
 DECAY = 0.15  # the bound's decay per cell of radius, before two radii are measured (plates: 0.12-0.15)
+DENSE_FRACTION = 0.25  # a level predicted to couple this share of its node pairs is built exact (`dense_anyway`)
+EXACT_BYTES = 2**28  # ... if its dense K^m fits in this (5,792 DOFs)
 
 
 class Localized(Coarsener):
@@ -70,14 +69,20 @@ class Localized(Coarsener):
 
     name = "localized"
     SCHEMA = {"radius": (int, False, None), "tolerance": ((int, float), False, None),
-              "operator_tolerance": ((int, float), False, None), "group": (int, False, None)}
-    EXAMPLES = [{"radius": 2}, {"tolerance": 1e-8}, {"operator_tolerance": 1e-8}]
+              "operator_tolerance": ((int, float), False, None), "group": (int, False, None),
+              "exact_when_dense": (bool, False, None)}
+    # The tolerances' searches (exact_when_dense off: these bodies are small enough to be built exact,
+    # which the probing method's examples check, and the distributed layout does not do).
+    EXAMPLES = [{"radius": 2}, {"tolerance": 1e-8, "exact_when_dense": False},
+                {"operator_tolerance": 1e-8, "exact_when_dense": False}]
     needs_parts = True
+    FIRST_RADIUS, DECAY = 2, DECAY  # the radius search's first try and the decay it assumes before measuring one
 
     def __init__(self, radius: int | None = None, tolerance: float | None = None, group: int | None = None,
-                 certify: bool = True, operator_tolerance: float | None = None):
+                 certify: bool = True, operator_tolerance: float | None = None, exact_when_dense: bool | None = None):
         given = {k: v for k, v in dict(radius=radius, tolerance=tolerance, group=group,
-                                       operator_tolerance=operator_tolerance).items() if v is not None}
+                                       operator_tolerance=operator_tolerance,
+                                       exact_when_dense=exact_when_dense).items() if v is not None}
         super().__init__(**given)
         chosen = [key for key in ("radius", "tolerance", "operator_tolerance") if given.get(key) is not None]
         if len(chosen) > 1:
@@ -95,6 +100,10 @@ class Localized(Coarsener):
         self.tolerance = None if tolerance is None else float(tolerance)
         self.operator_tolerance = None if operator_tolerance is None else float(operator_tolerance)
         self.group = None if group is None else int(group)
+        if exact_when_dense is not None and not isinstance(exact_when_dense, (bool, np.bool_)):
+            raise InputError(f"must be true or false, got {exact_when_dense!r}", field="coarsening.exact_when_dense")
+        self.exact_when_dense = True if exact_when_dense is None else bool(exact_when_dense)
+        self._exact: dict[int, ExactTransfer] = {}  # the transfers of the levels built exact (`exact_level`)
         self.certify = bool(certify) or self.tolerance is not None or self.operator_tolerance is not None
         self._builder = (None, None)  # (a layout's patches, their Builder): reused by the tries of one build
 
@@ -104,11 +113,16 @@ class Localized(Coarsener):
         end of `load_error_interval` at the level's solution of them, `hierarchy.load_solution`),
         `operator_tolerance` the operator bound (`error_bound`, any load). Without loads to solve
         (`load_solution` None) a `tolerance` is taken for the operator bound, and the stats say so."""
+        dense = self.dense_anyway(hierarchy, m)
+        if dense is not None:
+            return self.exact_level(hierarchy, m, dense)
         loads = self.tolerance is not None and hierarchy.load_solution is not None
 
         def attempt(radius):
             P, stats = self.prolongation(hierarchy, m, radius)
-            K, bounds = self.galerkin_level(hierarchy, m, P)
+            # A try judged by the loads' error needs no operator bound: its eigenvalue (a
+            # Krylov-Schur solve, 10 % of a try) is computed for the chosen radius only.
+            K, bounds = self.galerkin_level(hierarchy, m, P, operator_bound=not loads)
             stats = dict(stats, **bounds)
             if loads:
                 stats.update(self.load_error(hierarchy, m, P, K, stats["lambda_min_ff"]))
@@ -120,12 +134,56 @@ class Localized(Coarsener):
         else:
             (P, K), stats = search_radius(attempt, tolerance, m,
                                           discard=lambda built: (built[0].destroy(), built[1].destroy()),
-                                          key="load_error_bound" if loads else "error_bound")
+                                          key="load_error_bound" if loads else "error_bound",
+                                          first=self.FIRST_RADIUS, decay=self.DECAY)
             stats["tolerance_target"] = ("the scene's loads" if loads else "any load (operator bound)" if
                                          self.tolerance is None else "any load (operator bound: no loads to solve)")
+        if loads:
+            top = K.largest_eigenvalue()
+            stats.update(certificate(stats["residual_norm"], stats["lambda_min_ff"], top), lambda_max=top)
         self._builder = (None, None)  # its factorizations served this level's tries; free them
         self.built += [P, K]
         return LevelBuild(K, SparseTransfer(P, 0, m), stats)
+
+    def coupling_reach(self, radius: int) -> int:
+        """How far (level-m cells, along each axis) a coarse row of K^m reaches at `radius`: a
+        group's corrector spreads `radius` cells past the group, whose first guess reaches one cell
+        past it; a row couples two such supports (on the seed's bar: 24 cells at radius 7, group 3)."""
+        group = self.group or max(1, radius // 2)
+        return 2 * (radius + group + 1)
+
+    def dense_anyway(self, hierarchy, m: int) -> dict | None:
+        """Why level m is better built exact, or None. With a tolerance on one process
+        (`exact_when_dense`, default true): the radius that DECAY predicts for it from an error of 1
+        at radius 0 couples at least DENSE_FRACTION of the level's node pairs (the body is
+        narrower than a coarse row's reach), and the dense level fits EXACT_BYTES. Sparse storage
+        then saves less than 4x and its factorization fills in, while the exact Schur complement is
+        one MUMPS factorization (on the seed's bar at 1e-6: 0.66, 0.19 and 0.14 s against 7-25 s a
+        level; docs/performance.md) and has no error."""
+        tolerance = self.tolerance if self.tolerance is not None else self.operator_tolerance
+        if tolerance is None or not self.exact_when_dense or hierarchy.layout.name != "replicated":
+            return None
+        level, body = hierarchy.levels[m], hierarchy.body
+        n_m = len(level.nodes) * hierarchy.levels[0].dof
+        if 8.0 * n_m * n_m > EXACT_BYTES:
+            return None
+        radius = max(self.FIRST_RADIUS, int(np.ceil(np.log(tolerance) / np.log(self.DECAY))))
+        reach = self.coupling_reach(radius) * body.h * 2**m
+        tree = cKDTree(body.points[level.nodes])
+        density = float(tree.count_neighbors(tree, reach, p=np.inf)) / len(level.nodes) ** 2
+        if density < DENSE_FRACTION:
+            return None
+        return {"exact_level": f"the radius {radius} that the tolerance needs couples {density:.0%} of the level's "
+                               f"node pairs (a body narrower than a coarse row's reach): the exact Schur complement is "
+                               f"cheaper and has no error", "radius_predicted": radius, "density_predicted": density}
+
+    def exact_level(self, hierarchy, m: int, why: dict) -> LevelBuild:
+        """Level m as the exact method's default builds it: the MUMPS Schur complement of K^0 (its
+        transfer: `transfer`, solves with a factorization of K^0_ff on first use)."""
+        level0 = hierarchy.levels[0]
+        K = level0.operator.schur(level0.dofs(hierarchy.levels[m].nodes))
+        self.built.append(K)
+        return LevelBuild(K, None, dict(why, error_bound=0.0))
 
     def load_error(self, hierarchy, m: int, P, K, lam_min: float) -> dict:
         """The certified interval of the relative work error of the scene's loads on the level
@@ -147,8 +205,9 @@ class Localized(Coarsener):
         return P, {"radius": radius, "group": group, "patch_seconds": builder.seconds, "nonzeros_P": P.nonzeros,
                    "patch_factorizations": builder.factors.misses, "patch_reuses": builder.factors.hits}
 
-    def galerkin_level(self, hierarchy, m: int, P):
-        """(K^m = P^T K^0 P, its certified bounds (module docstring) unless `certify` is off)."""
+    def galerkin_level(self, hierarchy, m: int, P, operator_bound: bool = True):
+        """(K^m = P^T K^0 P, its certified bounds (module docstring) unless `certify` is off; with
+        `operator_bound` False, only ||R|| and lambda_min(K_ff), what the loads' interval needs)."""
         K0 = hierarchy.levels[0].operator
         KP = K0.matmult(P)  # the certificate's residual R = (K^0 P)_f too
         try:
@@ -159,8 +218,11 @@ class Localized(Coarsener):
             norm_R = KP.norm_upper(free)
         finally:
             KP.destroy()
+        lam_min = self.lambda_min(hierarchy, m, free)
+        if not operator_bound:
+            return K, {"residual_norm": float(norm_R), "lambda_min_ff": float(lam_min), "error_bound": float("nan")}
         top = K.largest_eigenvalue()  # a Ritz value (Krylov-Schur): it lies below lambda_max(K^m)
-        return K, dict(certificate(norm_R, self.lambda_min(hierarchy, m, free), top), lambda_max=top)
+        return K, dict(certificate(norm_R, lam_min, top), lambda_max=top)
 
     def lambda_min(self, hierarchy, m: int, free: np.ndarray) -> float:
         """Certified lower bound of lambda_min(K_ff), once per level of a hierarchy (it does not
@@ -209,111 +271,34 @@ class Localized(Coarsener):
     def transfer_from_cache(self, arrays: dict, m: int) -> SparseTransfer:
         return transfer_from_cache(arrays, m)
 
-    def transfer(self, hierarchy, fine: int, coarse: int) -> SparseTransfer:
-        """P from level `coarse` to level 0, or its rows at the nodes of level `fine`."""
-        return from_level_0(hierarchy, fine, coarse)
+    def transfer(self, hierarchy, fine: int, coarse: int):
+        """P from level `coarse` to level 0, or its rows at the nodes of level `fine`; for a level
+        built exact (`exact_level`, no P), S from level 0's factorization, or its rows."""
+        if hierarchy[coarse].transfer is not None:
+            return from_level_0(hierarchy, fine, coarse)
+        if coarse not in self._exact:
+            level0 = hierarchy.levels[0]
+            self._exact[coarse] = ExactTransfer(hierarchy, 0, coarse, level0.operator,
+                                                level0.dofs(hierarchy.levels[coarse].nodes))
+        exact = self._exact[coarse]
+        return exact if fine == 0 else RowsOf(exact, hierarchy.levels[0].dofs(hierarchy.levels[fine].nodes))
+
+    def release(self):
+        for transfer in self._exact.values():
+            transfer.release()
+        self._exact.clear()
+        super().release()
 
 
-class Builder:
-    """The patch correctors of one process's share of a level (a layout's `Patches`): cell
-    groups, patches and their solves.
-
-    patches  K (scipy CSR, exact on every patch), points, kept (identity rows of P), P0 (the first
-             guess, columns = the level-m DOFs), parts (the rank-one terms of the groups handled here)
-    cell     the level-m cell size 2^m h;  origin: the corner of the grid of cells (the body's)
-    """
-
-    def __init__(self, patches, cell: float, origin: np.ndarray, m: int, dof: int):
-        K, kept, P0, parts = patches.K, patches.kept, patches.P0, patches.parts
-        self.K, self.points, self.kept, self.P0, self.parts = K, patches.points, kept, P0, parts
-        self.m, self.dof, self.cell, self.origin = m, dof, cell, origin
-        is_free = np.ones(K.shape[0], dtype=bool)
-        is_free[kept] = False
-        self.is_free = is_free
-        self.free = np.flatnonzero(is_free)
-        self.HP0 = sp.csr_matrix(parts.H @ P0)
-        for A in (self.K, self.HP0, parts.H):  # no duplicate entries: `gather_rows` writes each once
-            A.sum_duplicates()
-        self._position = np.full(K.shape[0], -1, dtype=np.int64)  # scratch of `_block`, all -1 between uses
-        self.seconds = 0.0
-        self.factors = PatchFactors()
-
-    def correction(self, radius: int, group: int | None = None) -> sp.csr_matrix:
-        """sum_G Q_G over the groups of this builder's terms (rows: its nodes' DOFs)."""
-        t0 = time.perf_counter()
-        if self.parts.H.shape[0] == 0:  # a rank whose groups are all another's
-            return sp.csr_matrix(self.P0.shape)
-        group = group or max(1, radius // 2)
-        size = self.cell * group
-        key = cell_keys(np.floor((self.parts.centres - self.origin) / size).astype(np.int64))
-        order = np.argsort(key, kind="stable")
-        starts = np.flatnonzero(np.r_[True, key[order][1:] != key[order][:-1]])
-        stops = np.r_[starts[1:], len(order)]
-        centres = np.array([np.floor((self.parts.centres[order[a]] - self.origin) / size) for a in starts])
-        centres = self.origin + (centres + 0.5) * size
-        tree = cKDTree(self.points)
-        reach = 0.5 * size + radius * self.cell + 1e-9 * self.cell
-        patches = tree.query_ball_point(centres, reach, p=np.inf) if len(starts) else []
-        sums: list[sp.csr_matrix] = []  # partial sums of the batches (`add_partial`)
-        batch: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        # Many small dense factorizations: a threaded BLAS only adds its start-up (and, on a busy
-        # machine, spin-waiting threads: 26 ms instead of 0.1 ms a solve, measured) to each.
-        with threadpool_limits(1, user_api="blas"):
-            entries = 0
-            for g, (a, b) in enumerate(zip(starts, stops)):
-                batch.append(self._corrector(order[a:b], np.asarray(patches[g], dtype=np.int64)))
-                entries += batch[-1][2].size
-                if entries >= BATCH_ENTRIES or g == len(starts) - 1:  # bounded memory of the triplets
-                    add_partial(sums, assemble_triplets(batch, self.P0.shape))
-                    batch, entries = [], 0
-        Q = sp.csr_matrix(self.P0.shape)
-        for partial in sums:
-            Q = Q + partial
-        self.seconds = time.perf_counter() - t0
-        return Q
-
-    def _corrector(self, rows: np.ndarray, patch_nodes: np.ndarray):
-        """-(K_ff on the patch)^-1 (K_G P_0)_f for the terms `rows` of one group G, as COO parts.
-        The small blocks are gathered with numpy (`gather_rows`, `_block`): scipy's fancy
-        indexing cost about 1 ms a call, 55 % of a level's build at radius 1 (measured)."""
-        touched, H_d = gather_rows(self.parts.H, rows)
-        columns, M_d = gather_rows(self.HP0, rows)
-        free = self.is_free[touched]
-        free_touched = touched[free]
-        if len(free_touched) == 0 or len(columns) == 0:
-            return free_touched, columns, np.zeros((len(free_touched), len(columns)))
-        # (K_G P_0) on the free DOFs it touches: small dense products.
-        B = H_d[:, free].T @ (self.parts.s[rows, None] * M_d)
-        nodes = np.union1d(patch_nodes, touched // self.dof)
-        dofs = (self.dof * nodes[:, None] + np.arange(self.dof)).ravel()
-        patch = dofs[self.is_free[dofs]]
-        rhs = np.zeros((len(patch), len(columns)))
-        rhs[np.searchsorted(patch, free_touched)] = -B
-        block = self._block(patch) if len(patch) <= DENSE_PATCH else self.K[patch][:, patch]
-        return patch, columns, self.factors.solve(block, rhs)
-
-    def _block(self, dofs: np.ndarray) -> np.ndarray:
-        """K[dofs][:, dofs] as a dense array (dofs increasing)."""
-        position = self._position
-        position[dofs] = np.arange(len(dofs))
-        try:
-            row, col, values = row_entries(self.K, dofs)
-            inside = position[col] >= 0
-            out = np.zeros((len(dofs), len(dofs)))
-            out[row[inside], position[col[inside]]] = values[inside]
-        finally:
-            position[dofs] = -1
-        return out
-
-
-def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "error_bound"):
-    """The smallest tried radius whose bound meets `tolerance` (or MAX_RADIUS): radius 2, then the
-    radius predicted from the bound's decay (DECAY per cell at first, then as measured).
+def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "error_bound", first: int = 2,
+                  decay: float = DECAY):
+    """The smallest tried radius whose bound meets `tolerance` (or MAX_RADIUS): radius `first`, then the
+    radius predicted from the bound's decay (`decay` per cell at first, then as measured).
     `attempt(radius)` builds the level at that radius and returns (what it built, its bounds);
     `discard(built)` frees a rejected try (each is rejected before the next is built). Returns
     (the chosen build, its bounds with `radii_tried`): the last try. The serial and the
     distributed localized methods search with it, so they choose the same radii."""
-    bounds, radius, built = {}, 2, None
+    bounds, radius, built = {}, first, None
     while True:
         if built is not None and discard is not None:
             discard(built)
@@ -322,7 +307,7 @@ def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "e
         if bound <= tolerance or radius >= MAX_RADIUS:
             break
         known = sorted((r, s[key]) for r, s in bounds.items() if np.isfinite(s[key]))
-        rate = DECAY
+        rate = decay
         if len(known) >= 2 and known[-2][1] > known[-1][1] > 0:
             rate = (known[-1][1] / known[-2][1]) ** (1.0 / (known[-1][0] - known[-2][0]))
         rate = min(max(rate, 0.02), 0.8)

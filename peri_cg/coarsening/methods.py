@@ -21,6 +21,7 @@ from peri_cg.coarsening.base import Coarsener
 from peri_cg.coarsening.exact import Exact
 from peri_cg.coarsening.implicit import Implicit
 from peri_cg.coarsening.localized import Localized
+from peri_cg.coarsening.probing import Probing
 from peri_cg.coarsening.smoothed import Smoothed
 from peri_cg.errors import InputError
 
@@ -36,6 +37,7 @@ class Entry:
 METHODS: dict[str, Entry] = {
     "exact": Entry(Exact),  # dense levels, built on every process (the replicated route)
     "localized": Entry(Localized, distributed=True),
+    "probing": Entry(Probing),  # the localized level from one factorization of K_ff (replicated layout)
     "implicit": Entry(Implicit, distributed=True, stored=False),
     "smoothed": Entry(Smoothed, scene=False, distributed=True),
 }

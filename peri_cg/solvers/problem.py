@@ -160,6 +160,9 @@ class Solution:
     forces: dict[str, np.ndarray]  # per condition: the force it applies to the body
     seconds: float
     iterations: int
+    factor_seconds: float = 0.0    # of `seconds`: the factorization (or the preconditioner's set-up)
+    load_seconds: float = 0.0      # of `seconds`: the solve of the load with it, refinement included
+    factor_entries: int = 0        # entries of the factors (MUMPS INFOG(29); dense: n (n + 1) / 2)
 
 
 def _check_stiffness(level: Level, fixed: np.ndarray) -> None:
@@ -280,8 +283,9 @@ def _system_residual(op, f: np.ndarray, fixed: np.ndarray, system: System, reduc
 
 
 def _ksp_solve(system: System, index: int, prefix: str, comm, refinement_steps: int,
-               residual=None) -> tuple[np.ndarray, int]:
-    """(u of the level, KSP iterations) of the PETSc system, then `refinement_steps` of iterative
+               residual=None) -> tuple[np.ndarray, int, dict]:
+    """(u of the level, KSP iterations, the work: `factor_seconds`, `load_seconds`,
+    `factor_entries`) of the PETSc system, then `refinement_steps` of iterative
     refinement x += A^-1 (b - A x) reusing a direct factorization (skipped with an iterative
     -solve_ksp_type, where it would be a second full solve). `residual(x, out)` writes b - A x
     into `out` (default: A.mult in working precision)."""
@@ -292,6 +296,7 @@ def _ksp_solve(system: System, index: int, prefix: str, comm, refinement_steps: 
                 pp.destroying(_configure(ksp, system, index, prefix)) as factor:
             if workspace is not None and factor is not None:
                 factor.setMumpsIcntl(14, workspace)
+            t0 = time.perf_counter()
             try:
                 _factor(ksp, factor, index, prefix)
             except SolverError:
@@ -301,6 +306,7 @@ def _ksp_solve(system: System, index: int, prefix: str, comm, refinement_steps: 
                 log.info("level %d: MUMPS workspace too small (INFOG(1) = %d); factoring again with ICNTL(14) = %d",
                          index, factor.getMumpsInfog(1), WORKSPACE_RETRIES[WORKSPACE_RETRIES.index(workspace) + 1])
                 continue
+            t1 = time.perf_counter()
             _run(ksp, system.b, system.x, index, prefix)
             iterations = ksp.getIterationNumber()
             if ksp.getType() == "preonly" and refinement_steps > 0:
@@ -313,7 +319,19 @@ def _ksp_solve(system: System, index: int, prefix: str, comm, refinement_steps: 
                             residual(system.x, r)
                         _run(ksp, r, correction, index, prefix)
                         system.x.axpy(1.0, correction)
-            return system.full(system.x), iterations
+            return system.full(system.x), iterations, {"factor_seconds": t1 - t0, "load_seconds": time.perf_counter() - t1,
+                                                       "factor_entries": factor_entries(factor, system.A)
+                                                       if ksp.getType() == "preonly" else 0}
+
+
+def factor_entries(factor, A) -> int:
+    """Entries of a factorization: MUMPS's INFOG(29) (negative: millions, summed over the
+    processes), or n (n + 1) / 2 for a dense Cholesky of the n x n system."""
+    if factor is not None:
+        count = int(factor.getMumpsInfog(29))
+        return count if count >= 0 else -count * 10**6
+    n = A.getSize()[0]
+    return n * (n + 1) // 2
 
 
 # MUMPS's estimate of its workspace can fall short when pivots are delayed (null-pivot detection,
@@ -354,11 +372,12 @@ def solve(level: Level, problem: Problem, comm, prefix: str = "solve_", refineme
     specific = f"{prefix}l{level.index}_"
     with pp.destroying(system.A, system.b, system.x, system.P), pp.options_inherited(prefix, specific):
         refine = _system_residual(op, f, fixed, system, kind != "mumps") if system.ksp_type == "preonly" else None
-        u, iterations = _ksp_solve(system, level.index, specific, comm, refinement_steps, refine)
+        u, iterations, work = _ksp_solve(system, level.index, specific, comm, refinement_steps, refine)
     residual = op.extended_product(u) - f
     forces = {}
     for c in problem.conditions:
         local = level.local(np.atleast_1d(c.nodes))
         total = residual if isinstance(c, Displacement) else f
         forces[c.name] = np.asarray(total.reshape(-1, level.dof)[local].sum(axis=0), dtype=float)
-    return Solution(level.index, u.reshape(level.n_nodes, level.dof), forces, time.perf_counter() - t0, iterations)
+    return Solution(level.index, u.reshape(level.n_nodes, level.dof), forces, time.perf_counter() - t0, iterations,
+                    **work)

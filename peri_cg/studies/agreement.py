@@ -24,7 +24,8 @@ with ``scale`` chosen per *family* of quantities (`family`, `scale`):
   scale, so a zero component compares against its siblings. Nothing is grouped across levels or
   rows: a condition number of 1.2e5 on level 1 is not judged against level 0's 4.9e5.
 
-Not compared (`EXCLUDE`): timings (``*seconds*``), memory (``bytes``, ``memory_bytes``),
+Not compared (`EXCLUDE`): timings (``*seconds*``) and the break-even loads they give, the
+factorizations' entry counts (MUMPS's fill depends on the rank count), memory (``bytes``, ``memory_bytes``),
 estimates, versions and paths, rank counts, the PETSc options, the free-text notes (they quote
 measured round-off to two digits) and cache flags. Strings and booleans that are not excluded
 must be equal (they are reported as mismatches, not counted as numbers); a path present in one
@@ -52,6 +53,7 @@ TOLERANCE = 1e-12
 EXCLUDE = [
     r"^versions\b", r"^source$", r"^ranks$", r"^petsc_options\b", r"^stages\[\d+\]\.seconds$",
     r"^estimates\b", r"seconds", r"bytes", r"^notes\b", r"reused_from_cache", r"^files\b",
+    r"break_even_loads", r"factor_entries",
     r"(^|\.)date\b", r"(^|\.)time_stamp\b", r"(^|\.)path\b", r"(^|\.)dir\b", r"^parallel\b",
 ]
 _EXCLUDE = [re.compile(p) for p in EXCLUDE]

@@ -16,7 +16,8 @@ def run_solve(context: Context, m: int) -> None:
                              f"cause: moduli, loads or coordinates so large or small that K^{m} or its solve "
                              f"overflows; rescale the units (e.g. GPa and mm) so they are nearer 1")
     context.solutions[m] = s
-    context.found[m].update(solve_seconds=s.seconds, end_forces={k: v.tolist() for k, v in s.forces.items()},
+    context.found[m].update(solve_seconds=s.seconds, factor_seconds=s.factor_seconds, load_seconds=s.load_seconds,
+                            factor_entries=s.factor_entries, end_forces={k: v.tolist() for k, v in s.forces.items()},
                             max_abs_displacement=float(np.abs(s.u).max()))
 
 

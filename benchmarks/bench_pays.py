@@ -1,0 +1,118 @@
+"""When a coarse model pays for itself (issue 20): every variant's levels at one tolerance, side by
+side with the exact method and level 0 in the same run.
+
+    .venv/bin/python benchmarks/bench_pays.py [--case bar|plate] [--n 100] [--tolerance 1e-6]
+                                              [--variants exact localized probing probing+exact]
+
+Cases: `bar`, the seed's composite bar (4 x 1, h = 0.025, 12,800 DOFs, a 10x stiffer layer, an edge
+crack); `plate`, an n x n plate of the same kind (1 x 1, h = 1/n, a stiff fibre of contrast 100
+along its middle, an edge crack to 0.3 of its height). Both are clamped on the left and pulled on
+the right (examples.composite_bar_crack). Variants:
+
+  exact          the exact method (MUMPS Schur complement of K^0, every level from level 0)
+  localized      patch correctors at `tolerance` (the scene's loads), exact_when_dense = false
+  probing        probed correctors at `tolerance`, exact_when_dense = false
+  probing+exact  probing at `tolerance` as a scene gets it: a level that the tolerance would make
+                 dense is built exact (Localized.dense_anyway)
+
+Per level: the radius chosen (tried), the end-force error measured against level 0, the certified
+interval, nonzeros and factor entries against level 0's, the build seconds and their ratio to the
+exact method's step in this run, one factorization and one load's solve, and the loads after which
+the level pays as their solver (app/report.break_even's rule). Nothing is written; the BLAS kernel
+is printed. One run; the machine is shared, so compare the ratios.
+"""
+import argparse
+import sys
+import time
+
+import petsc4py
+
+parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+parser.add_argument("--case", choices=("bar", "plate"), default="bar")
+parser.add_argument("--n", type=int, default=100, help="the plate's nodes along each side")
+parser.add_argument("--tolerance", type=float, default=1e-6)
+parser.add_argument("--levels", type=int, default=3)
+parser.add_argument("--variants", nargs="+", default=["exact", "localized", "probing", "probing+exact"])
+args, petsc_args = parser.parse_known_args()
+petsc4py.init([sys.argv[0]] + petsc_args)
+
+import numpy as np  # noqa: E402
+from petsc4py import PETSc  # noqa: E402
+
+from peri_cg.app.environment import blas_kernel  # noqa: E402
+from peri_cg.app.report import break_even  # noqa: E402
+from peri_cg.coarsening.hierarchy import coarsen  # noqa: E402
+from peri_cg.examples import composite_bar_crack, level0_stiffness  # noqa: E402
+from peri_cg.model.assembly import stiffness_parts  # noqa: E402
+from peri_cg.solvers.problem import solve  # noqa: E402
+
+
+def example():
+    if args.case == "bar":
+        return composite_bar_crack(spacing=0.025), "the seed's bar"
+    return (composite_bar_crack(spacing=1.0 / args.n, length=1.0, height=1.0, contrast=100.0),
+            f"a {args.n} x {args.n} plate, fibre contrast 100, edge crack")
+
+
+def variant(name):
+    options = {"tolerance": args.tolerance}
+    if name == "exact":
+        return "exact", {}
+    if name in ("localized", "probing"):
+        return name, dict(options, exact_when_dense=False)
+    return "probing", options
+
+
+def record(level, seconds, s, nonzeros0):
+    return {"level": level.index, "build_seconds": seconds, "factor_seconds": s.factor_seconds,
+            "load_seconds": s.load_seconds, "factor_entries": s.factor_entries, "nonzeros": level.nonzeros,
+            "reused_from_cache": False}
+
+
+def main():
+    ex, title = example()
+    body, problem = ex.body, ex.problem
+    K0 = level0_stiffness(ex)
+    parts = stiffness_parts(body, ex.bonds, ex.materials)
+    keep = problem.nodes_to_keep()
+    comm = PETSc.COMM_SELF
+    base = coarsen(body, K0, 2, args.levels, keep, build=[])
+    reference = solve(base[0], problem, comm)
+    f0 = np.asarray(reference.forces["right"])
+    level0 = record(base[0], 0.0, reference, base[0].nonzeros)
+    print(f"BLAS kernel: {blas_kernel()}\n{title}: {K0.shape[0]} DOFs, {K0.nnz} nonzeros; tolerance "
+          f"{args.tolerance:.0e}; level 0: factorization {reference.factor_seconds:.3f} s, a load "
+          f"{reference.load_seconds:.4f} s, {reference.factor_entries} factor entries\n", flush=True)
+    exact_seconds = {}
+    print("| variant | level | DOFs | radius (tried) | measured end-force error | interval | nonzeros / level 0 | "
+          "factor entries / level 0 | build s | build / exact step | factorization s | a load s | pays from |")
+    print("|---|---:|---:|---|---:|---|---:|---:|---:|---:|---:|---:|---|")
+    for name in args.variants:
+        method, options = variant(name)
+        hierarchy = coarsen(body, K0, 2, args.levels, keep, method, parts=parts, build=[], **options)
+        hierarchy.load_solution = lambda level: solve(level, problem, comm).u.ravel()
+        for m in range(1, args.levels + 1):
+            t0 = time.perf_counter()
+            level = hierarchy[m]
+            seconds = time.perf_counter() - t0
+            if name == "exact":
+                exact_seconds[m] = seconds
+            s = solve(level, problem, comm)
+            error = np.linalg.norm(np.asarray(s.forces["right"]) - f0) / np.linalg.norm(f0)
+            rows = [dict(level0), record(level, seconds, s, base[0].nonzeros)]
+            break_even(rows)
+            st, n = level.stats, rows[1]["break_even_loads"]
+            interval = st.get("load_error_interval")
+            radius = ("exact" if "exact_level" in st or name == "exact" else
+                      f"{st.get('radius')} ({', '.join(map(str, st.get('radii_tried', [])))})")
+            ratio = f"{seconds / exact_seconds[m]:.1f}" if m in exact_seconds else "-"
+            print(f"| {name} | {m} | {level.n_dofs} | {radius} | {error:.2e} | "
+                  f"{f'[{interval[0]:.2e}, {interval[1]:.2e}]' if interval else '-'} | "
+                  f"{level.nonzeros / base[0].nonzeros:.2f} | {s.factor_entries / reference.factor_entries:.2f} | "
+                  f"{seconds:.2f} | {ratio} | {s.factor_seconds:.3f} | {s.load_seconds:.4f} | "
+                  f"{'never' if n is None else f'{n} loads'} |", flush=True)
+        hierarchy.close()
+
+
+if __name__ == "__main__":
+    main()
