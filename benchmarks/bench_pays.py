@@ -3,6 +3,7 @@ side with the exact method and level 0 in the same run.
 
     .venv/bin/python benchmarks/bench_pays.py [--case bar|plate] [--n 100] [--tolerance 1e-6]
                                               [--variants exact localized probing probing+exact]
+                                              [--only 3]
 
 Cases: `bar`, the seed's composite bar (4 x 1, h = 0.025, 12,800 DOFs, a 10x stiffer layer, an edge
 crack); `plate`, an n x n plate of the same kind (1 x 1, h = 1/n, a stiff fibre of contrast 100
@@ -33,6 +34,7 @@ parser.add_argument("--n", type=int, default=100, help="the plate's nodes along 
 parser.add_argument("--tolerance", type=float, default=1e-6)
 parser.add_argument("--levels", type=int, default=3)
 parser.add_argument("--variants", nargs="+", default=["exact", "localized", "probing", "probing+exact"])
+parser.add_argument("--only", type=int, nargs="+", help="build and solve only these levels (each from level 0)")
 args, petsc_args = parser.parse_known_args()
 petsc4py.init([sys.argv[0]] + petsc_args)
 
@@ -91,7 +93,7 @@ def main():
         method, options = variant(name)
         hierarchy = coarsen(body, K0, 2, args.levels, keep, method, parts=parts, build=[], **options)
         hierarchy.load_solution = lambda level: solve(level, problem, comm).u.ravel()
-        for m in range(1, args.levels + 1):
+        for m in args.only or range(1, args.levels + 1):
             t0 = time.perf_counter()
             level = hierarchy[m]
             seconds = time.perf_counter() - t0

@@ -337,3 +337,25 @@ def test_a_zero_coarse_solution_has_no_load_error(PETSc):
     level = h[1]
     assert work_error_interval(h[0].operator, level.transfer.P, level.operator, free_mask(h, 1),
                                np.zeros(level.n_dofs), level.stats["lambda_min_ff"]) == (0.0, 0.0)
+
+
+def test_a_tolerance_met_far_over_steps_back_to_the_radius_the_decay_predicts():
+    """search_radius on a bound that falls 10x per cell from 0.1 at radius 2: the first
+    prediction (decay 0.15) overshoots to radius 9 (1e-8 against 1e-6 asked); the step back
+    takes radius 7 (1e-6), and every other try is discarded."""
+    from peri_cg.coarsening.localized import search_radius
+
+    tried, discarded = [], []
+
+    def attempt(radius):
+        tried.append(radius)
+        return f"level at {radius}", {"error_bound": 0.1 * 0.1 ** (radius - 2)}
+
+    built, stats = search_radius(attempt, 1e-6 * (1 + 1e-9), 1, discard=discarded.append, first=2, decay=0.15)
+    assert tried == [2, 9, 7] and built == "level at 7" and stats["radii_tried"] == [2, 7, 9]
+    assert sorted(discarded) == ["level at 2", "level at 9"]
+    # a bound that misses at the step back keeps the larger radius
+    tried.clear(), discarded.clear()
+    built, stats = search_radius(lambda r: attempt(r) if r != 7 else (tried.append(7), ("level at 7", {
+        "error_bound": 1e-5}))[1], 1e-6 * (1 + 1e-9), 1, discard=discarded.append, first=2, decay=0.15)
+    assert built == "level at 9" and "level at 7" in discarded

@@ -16,7 +16,10 @@ def collect(context) -> dict:
     scene, model, hierarchy = context.scene, context.model, context.hierarchy
     levels = [level_record(context, lev) for lev in hierarchy.levels]
     break_even(levels)
-    exact = [f"level {r['level']}: built exact: {r['exact_level']}" for r in levels if r.get("exact_level")]
+    exact = [f"level {r['level']}: built exact: {r['exact_level']}" for r in levels if r.get("exact_level")] + [
+        f"level {r['level']}: localized on the distributed route, but one process would build it exact (so a serial run "
+        f"differs by this level's approximation): {r['exact_on_one_process']}" for r in levels
+        if r.get("exact_on_one_process")]
     notes = list(context.notes) + denser_notes(levels) + exact + break_even_notes(levels)
     return {
         "scene": scene.name, "source": scene.source, "scene_sha256": scene.digest,
@@ -56,7 +59,8 @@ def level_record(context, lev) -> dict:
               "reused_from_cache": lev.index in context.built_before}
     if lev.built:  # what a tolerance chose, and for what (coarsening/localized.py)
         record.update({key: lev.stats[key] for key in ("radius", "radii_tried", "tolerance_target",
-                                                       "load_error_interval", "exact_level", "radius_predicted")
+                                                       "load_error_interval", "exact_level", "radius_predicted",
+                                                       "exact_on_one_process")
                        if key in lev.stats})
     level0 = context.hierarchy.levels[0]
     if lev.built and level0.built and level0.nonzeros:

@@ -58,6 +58,7 @@ MAX_RADIUS = 16
 DECAY = 0.15  # the bound's decay per cell of radius, before two radii are measured (plates: 0.12-0.15)
 DENSE_FRACTION = 0.25  # a level predicted to couple this share of its node pairs is built exact (`dense_anyway`)
 EXACT_BYTES = 2**28  # ... if its dense K^m fits in this (5,792 DOFs)
+BACK = 10  # a tolerance met this many times over is followed by one step back (`search_radius`)
 
 
 class Localized(Coarsener):
@@ -114,7 +115,7 @@ class Localized(Coarsener):
         `operator_tolerance` the operator bound (`error_bound`, any load). Without loads to solve
         (`load_solution` None) a `tolerance` is taken for the operator bound, and the stats say so."""
         dense = self.dense_anyway(hierarchy, m)
-        if dense is not None:
+        if dense is not None and hierarchy.layout.name == "replicated":
             return self.exact_level(hierarchy, m, dense)
         loads = self.tolerance is not None and hierarchy.load_solution is not None
 
@@ -142,6 +143,8 @@ class Localized(Coarsener):
             top = K.largest_eigenvalue()
             stats.update(certificate(stats["residual_norm"], stats["lambda_min_ff"], top), lambda_max=top)
         self._builder = (None, None)  # its factorizations served this level's tries; free them
+        if dense is not None:  # the distributed layout has no exact level: say what one process would do
+            stats["exact_on_one_process"] = dense["exact_level"]
         self.built += [P, K]
         return LevelBuild(K, SparseTransfer(P, 0, m), stats)
 
@@ -153,15 +156,15 @@ class Localized(Coarsener):
         return 2 * (radius + group + 1)
 
     def dense_anyway(self, hierarchy, m: int) -> dict | None:
-        """Why level m is better built exact, or None. With a tolerance on one process
-        (`exact_when_dense`, default true): the radius that DECAY predicts for it from an error of 1
+        """Why level m is better built exact, or None. With a tolerance (`exact_when_dense`,
+        default true; `build` takes it on the replicated layout only): the radius that DECAY predicts for it from an error of 1
         at radius 0 couples at least DENSE_FRACTION of the level's node pairs (the body is
         narrower than a coarse row's reach), and the dense level fits EXACT_BYTES. Sparse storage
         then saves less than 4x and its factorization fills in, while the exact Schur complement is
         one MUMPS factorization (on the seed's bar at 1e-6: 0.66, 0.19 and 0.14 s against 7-25 s a
         level; docs/performance.md) and has no error."""
         tolerance = self.tolerance if self.tolerance is not None else self.operator_tolerance
-        if tolerance is None or not self.exact_when_dense or hierarchy.layout.name != "replicated":
+        if tolerance is None or not self.exact_when_dense:
             return None
         level, body = hierarchy.levels[m], hierarchy.body
         n_m = len(level.nodes) * hierarchy.levels[0].dof
@@ -295,8 +298,12 @@ def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "e
     """The smallest tried radius whose bound meets `tolerance` (or MAX_RADIUS): radius `first`, then the
     radius predicted from the bound's decay (`decay` per cell at first, then as measured).
     `attempt(radius)` builds the level at that radius and returns (what it built, its bounds);
-    `discard(built)` frees a rejected try (each is rejected before the next is built). Returns
-    (the chosen build, its bounds with `radii_tried`): the last try. The serial and the
+    `discard(built)` frees a rejected try (each is rejected before the next is built, but a
+    passing one stays while the step back is tried). A radius that meets the tolerance more than
+    BACK times over, above a failing one more than a cell below, is followed by one step back:
+    the radius that the decay measured between the two predicts, kept if it meets the tolerance
+    too (an error asked for is delivered within about BACK of it, not far below at many more
+    nonzeros). Returns (the chosen build, its bounds with `radii_tried`). The serial and the
     distributed localized methods search with it, so they choose the same radii."""
     bounds, radius, built = {}, first, None
     while True:
@@ -306,16 +313,33 @@ def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "e
         bound = bounds[radius][key]
         if bound <= tolerance or radius >= MAX_RADIUS:
             break
-        known = sorted((r, s[key]) for r, s in bounds.items() if np.isfinite(s[key]))
-        rate = decay
-        if len(known) >= 2 and known[-2][1] > known[-1][1] > 0:
-            rate = (known[-1][1] / known[-2][1]) ** (1.0 / (known[-1][0] - known[-2][0]))
-        rate = min(max(rate, 0.02), 0.8)
-        last = known[-1][1] if known else 1.0
-        needed = radius + int(np.ceil(np.log(tolerance / last) / np.log(rate))) if known else radius + 2
-        radius = min(MAX_RADIUS, max(needed, radius + 1))
+        radius = min(MAX_RADIUS, max(predicted_radius(bounds, key, tolerance, decay, radius), radius + 1))
+    failed = [r for r in bounds if r < radius and np.isfinite(bounds[r][key]) and bounds[r][key] > tolerance]
+    if bounds[radius][key] < tolerance / BACK and failed and max(failed) < radius - 1:
+        lower = max(failed)
+        rate = (bounds[radius][key] / bounds[lower][key]) ** (1.0 / (radius - lower)) if bounds[radius][key] > 0 else 0.02
+        back = lower + int(np.ceil(np.log(tolerance / bounds[lower][key]) / np.log(min(max(rate, 0.02), 0.8))))
+        back = min(max(back, lower + 1), radius - 1)
+        smaller, bounds[back] = attempt(back)
+        if bounds[back][key] <= tolerance:
+            built, smaller, radius = smaller, built, back
+        if discard is not None:
+            discard(smaller)
     stats = bounds[radius]
     if stats[key] > tolerance:
         log.warning("level %d: error bound %.1e above the tolerance %.0e at the largest radius %d",
                     m, stats[key], tolerance, radius)
     return built, dict(stats, radii_tried=sorted(bounds))
+
+
+def predicted_radius(bounds: dict, key: str, tolerance: float, decay: float, radius: int) -> int:
+    """The radius at which the bound reaches `tolerance`, from the last tried one and the decay per
+    cell (`decay` until two finite bounds measure it)."""
+    known = sorted((r, s[key]) for r, s in bounds.items() if np.isfinite(s[key]))
+    rate = decay
+    if len(known) >= 2 and known[-2][1] > known[-1][1] > 0:
+        rate = (known[-1][1] / known[-2][1]) ** (1.0 / (known[-1][0] - known[-2][0]))
+    rate = min(max(rate, 0.02), 0.8)
+    if not known:
+        return radius + 2
+    return known[-1][0] + int(np.ceil(np.log(tolerance / known[-1][1]) / np.log(rate)))

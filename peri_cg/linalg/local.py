@@ -234,7 +234,7 @@ def dense_galerkin(K: LevelOperator, P: LevelOperator) -> DenseOperator:
     return DenseOperator(0.5 * (G + G.T))
 
 
-DENSE_GALERKIN_BYTES = 2**28  # a coarse level up to this dense size (5,792 DOFs) may be formed dense by tiles
+DENSE_GALERKIN_BYTES = 2**30  # a coarse level up to this dense size (11,585 DOFs) may be formed dense by tiles
 # ... and only from this many nonzeros of P (the seed's bar at radius 4 has 2.7 M), where the product
 # is most of a level's build: the tiles sum in another order than PETSc's product, and a small
 # level's smallest eigenvalues then agree with the distributed route's to about 1e-12 of lambda_max,
