@@ -227,6 +227,17 @@ def test_error_vs_runtime_output(tmp_path, PETSc):
         bounds = [r["error_bound"] for r in local]
         assert all(b >= c * (1 - 1e-9) for b, c in zip(bounds, bounds[1:])) and bounds[-1] <= 1e-10
         assert local[-1]["rel_end_force_diff"] <= 1e-8
+    assert any(r["method"] == "probing" for r in rows)
+    cost = lambda r, n: r["build_seconds"] + r["factor_seconds"] + n * r["load_seconds"]  # noqa: E731
+    live = [r for r in rows if not r["skipped"]]
+    for r in live:  # the one-load front, recomputed: no other row as cheap and as accurate, better in one
+        dominated = any(cost(q, 1) <= cost(r, 1) and q["rel_end_force_diff"] <= r["rel_end_force_diff"] and
+                        (cost(q, 1), q["rel_end_force_diff"]) != (cost(r, 1), r["rel_end_force_diff"]) for q in live)
+        assert r["pareto"] == (not dominated), r
+    assert report["recommendation"] and "What to use" in (tmp_path / "report.md").read_text()
+    for rec in report["recommendation"]:  # the cheapest row that delivered the error, for that many loads
+        fit = [cost(r, rec["loads"]) for r in live if r["rel_end_force_diff"] <= rec["error"]]
+        assert rec["measured_error"] <= rec["error"] and np.isclose(rec["seconds"], min(fit))
 
 
 def test_the_first_guess_breaks_ties_by_index_not_by_the_search_tree():

@@ -34,6 +34,7 @@ def collect(context) -> dict:
         "invariance": invariance_summary(levels, context.plan),
         "refine": context.refine_record,
         "error_vs_runtime": context.error_vs_runtime,
+        "recommendation": context.recommendation,
         "dynamics": context.dynamics,
         "coarsening": hierarchy.method.describe(),
         "counts": dict(hierarchy.counts),
@@ -137,8 +138,15 @@ def error_vs_runtime(report: dict) -> list[str]:
     rows = report.get("error_vs_runtime")
     if not rows:
         return []
-    return ["", "Error against run time (every method and knob on this problem, against level 0; "
-                "error_vs_runtime.json, error_vs_runtime.png):", "", HEADER] + [format_row(SweepRow(**r)) for r in rows]
+    from peri_cg.studies.error_runtime import recommendation_lines
+
+    lines = ["", "Error against run time (every method and knob on this problem, against level 0; "
+                 "error_vs_runtime.json, error_vs_runtime.png; * on the Pareto front for one load):", "", HEADER]
+    lines += [format_row(SweepRow(**r)) + (" *" if r.get("pareto") else "") for r in rows]
+    if report.get("recommendation"):
+        lines += ["", "What to use (the cheapest level that delivered the error, for that many loads):", ""]
+        lines += recommendation_lines(report["recommendation"])
+    return lines
 
 
 def heading(report: dict) -> list[str]:

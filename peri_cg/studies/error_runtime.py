@@ -14,6 +14,8 @@ variant builds levels 1..M and solves on each, and returns one `SweepRow` per va
 
 The exact method is run only where its dense levels fit in `exact_memory` bytes; the rows say
 which variants were skipped and why. Level 0 is the reference row (level 0, method "level 0").
+Each row says whether it is on the Pareto front for one load (`pareto`); `recommendation` gives,
+for 1 to 1000 loads and an end-force error asked for, the cheapest row that delivered it.
 """
 from __future__ import annotations
 
@@ -30,6 +32,7 @@ from peri_cg.studies.invariance import displacement_difference, force_difference
 TOLERANCES = (1e-2, 1e-4, 1e-6, 1e-8, 1e-10)
 RADII = (1, 2, 3, 4, 6, 8)
 IMPLICIT_TOLERANCES = (1e-4, 1e-7, 1e-10)
+PROBING_TOLERANCES = (1e-4, 1e-6)
 EXACT_MEMORY = 4 * 2**30
 
 
@@ -48,11 +51,19 @@ class SweepRow:
     force_bound: float = 0.0
     dofs: int = 0
     skipped: str = ""
+    factor_seconds: float = 0.0   # of solve_seconds: the factorization
+    load_seconds: float = 0.0     # of solve_seconds: one load's solve with it
+    pareto: bool = False          # on the front of (build + solve seconds, end-force error) for one load
 
 
-def default_variants(radii=RADII, tolerances=TOLERANCES, implicit=IMPLICIT_TOLERANCES) -> list[tuple[str, dict]]:
+def default_variants(radii=RADII, tolerances=TOLERANCES, implicit=IMPLICIT_TOLERANCES,
+                     probing=PROBING_TOLERANCES) -> list[tuple[str, dict]]:
+    """The exact method; localized at each radius and operator tolerance; probing at each loads
+    tolerance; implicit. exact_when_dense off: each row the method's own level, not the exact
+    one it would take on a small body (that is the exact row)."""
     return ([("exact", {})] + [("localized", {"radius": r}) for r in radii]
-            + [("localized", {"operator_tolerance": t}) for t in tolerances]
+            + [("localized", {"operator_tolerance": t, "exact_when_dense": False}) for t in tolerances]
+            + [("probing", {"tolerance": t, "exact_when_dense": False}) for t in probing]
             + [("implicit", {"tolerance": t}) for t in implicit])
 
 
@@ -70,7 +81,8 @@ def sweep(body, K0, dof: int, problem: Problem, levels: int, comm, parts=None, k
     names = list(reference.forces)
     pulled = max(names, key=lambda name: np.linalg.norm(reference.forces[name]))
     rows = [SweepRow("level 0", "-", 0, 0.0, reference.seconds, base[0].nonzeros, base[0].memory_bytes,
-                     0.0, 0.0, 0.0, 0.0, base[0].n_dofs)]
+                     0.0, 0.0, 0.0, 0.0, base[0].n_dofs, factor_seconds=reference.factor_seconds,
+                     load_seconds=reference.load_seconds)]
     sizes = [len(nodes) * dof for nodes, _ in level_nodes(body, levels, keep)]
     for method, options in variants:
         if method == "exact" and max(sizes[1:]) ** 2 * 8 > exact_memory:
@@ -79,6 +91,7 @@ def sweep(body, K0, dof: int, problem: Problem, levels: int, comm, parts=None, k
                      for m in range(1, levels + 1)]
             continue
         hierarchy = coarsen(body, K0, dof, levels, keep, method, build=[], parts=parts, **options)
+        hierarchy.load_solution = lambda level: solve(level, problem, comm).u.ravel()  # for a `tolerance`
         with hierarchy:
             for m in range(1, levels + 1):
                 t0 = time.perf_counter()
@@ -89,9 +102,54 @@ def sweep(body, K0, dof: int, problem: Problem, levels: int, comm, parts=None, k
                                      level.memory_bytes, force_difference(s.forces, reference.forces, pulled),
                                      displacement_difference(s.u, level.nodes, reference.u),
                                      float(level.stats.get("error_bound", 0.0)), force_bound(hierarchy, m, s.u),
-                                     level.n_dofs))
+                                     level.n_dofs, factor_seconds=s.factor_seconds, load_seconds=s.load_seconds))
                 log(format_row(rows[-1]))
+    for r, front in zip(rows, pareto_front(rows)):
+        r.pareto = front
     return rows
+
+
+def cost(r: SweepRow, loads: int) -> float:
+    """Seconds to solve `loads` loads on the row's level: its build, one factorization, the loads."""
+    return r.build_seconds + r.factor_seconds + loads * r.load_seconds
+
+
+def pareto_front(rows: list[SweepRow], loads: int = 1) -> list[bool]:
+    """Whether each row is on the front of (cost of `loads` loads, end-force error): no other row
+    is as cheap and as accurate, and better in one."""
+    live = [(cost(r, loads), r.rel_end_force_diff) if not r.skipped and np.isfinite(r.rel_end_force_diff) else None
+            for r in rows]
+    return [p is not None and not any(q is not None and q[0] <= p[0] and q[1] <= p[1] and q != p for q in live)
+            for p in live]
+
+
+LOADS = (1, 10, 100, 1000)
+ERRORS = (1e-2, 1e-4, 1e-6)
+
+
+def recommendation(rows: list[SweepRow], loads=LOADS, errors=ERRORS) -> list[dict]:
+    """For each number of loads and end-force error asked for, the cheapest row that delivered it
+    (level 0 delivers any), with its cost against level 0's: what to use, and why in numbers."""
+    base = next(r for r in rows if r.method == "level 0")
+    out = []
+    for error in errors:
+        for n in loads:
+            fit = [r for r in rows if not r.skipped and r.rel_end_force_diff <= error]
+            best = min(fit, key=lambda r: cost(r, n))
+            out.append({"loads": n, "error": error, "method": best.method, "parameter": best.parameter,
+                        "level": best.level, "seconds": cost(best, n), "level_0_seconds": cost(base, n),
+                        "measured_error": best.rel_end_force_diff})
+    return out
+
+
+def recommendation_lines(recommended: list[dict]) -> list[str]:
+    lines = ["| loads | error asked | use | its seconds (build + factorization + loads) | level 0's seconds | "
+             "its measured error |", "|---:|---:|---|---:|---:|---:|"]
+    for r in recommended:
+        use = "level 0" if r["method"] == "level 0" else f"level {r['level']} of {r['method']} ({r['parameter']})"
+        lines.append(f"| {r['loads']} | {r['error']:.0e} | {use} | {r['seconds']:.3g} | {r['level_0_seconds']:.3g} | "
+                     f"{r['measured_error']:.1e} |")
+    return lines
 
 
 def force_bound(hierarchy, m: int, u: np.ndarray) -> float:

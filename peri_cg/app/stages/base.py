@@ -133,6 +133,7 @@ class Context:
     estimates   memory and time per stage (app/resources.py), from the model stage
     write_dir   where `write` puts files: the run's staging directory (app/outdir.py)
     error_vs_runtime  the rows of the error_vs_runtime stage
+    recommendation    what it recommends per number of loads and error (studies.error_runtime)
     dynamics    the dynamics stage's settings and rows (report.json "dynamics")
     report      the report (report.json), made by the report stage
     """
@@ -159,6 +160,7 @@ class Context:
     found: dict = dataclasses.field(default_factory=lambda: collections.defaultdict(dict))
     refine_record: dict | None = None
     error_vs_runtime: list | None = None
+    recommendation: list | None = None
     dynamics: dict | None = None
     warnings: list = dataclasses.field(default_factory=list)
     notes: list = dataclasses.field(default_factory=list)  # statements that need no action (report "notes")
