@@ -5,7 +5,8 @@ side with the exact method and level 0 in the same run.
                                               [--variants exact localized probing probing+exact]
                                               [--only 3]
 
-Cases: `bar`, the seed's composite bar (4 x 1, h = 0.025, 12,800 DOFs, a 10x stiffer layer, an edge
+Cases (`block`: the 3D LPS block of benchmarks/error_vs_runtime.py, 2 x 1 x 1, delta = 2.015 h, a crack
+through half its height, at spacing --h). `bar`, the seed's composite bar (4 x 1, h = 0.025, 12,800 DOFs, a 10x stiffer layer, an edge
 crack); `plate`, an n x n plate of the same kind (1 x 1, h = 1/n, a stiff fibre of contrast 100
 along its middle, an edge crack to 0.3 of its height). Both are clamped on the left and pulled on
 the right (examples.composite_bar_crack). Variants:
@@ -29,7 +30,8 @@ import time
 import petsc4py
 
 parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-parser.add_argument("--case", choices=("bar", "plate"), default="bar")
+parser.add_argument("--case", choices=("bar", "plate", "block"), default="bar")
+parser.add_argument("--h", type=float, default=0.0625, help="the block's spacing (0.0625: 28,611 DOFs)")
 parser.add_argument("--n", type=int, default=100, help="the plate's nodes along each side")
 parser.add_argument("--tolerance", type=float, default=1e-6)
 parser.add_argument("--levels", type=int, default=3)
@@ -44,16 +46,30 @@ from petsc4py import PETSc  # noqa: E402
 from peri_cg.app.environment import blas_kernel  # noqa: E402
 from peri_cg.app.report import break_even  # noqa: E402
 from peri_cg.coarsening.hierarchy import coarsen  # noqa: E402
-from peri_cg.examples import composite_bar_crack, level0_stiffness  # noqa: E402
+import peri_cg as pc  # noqa: E402
+from peri_cg.examples import composite_bar_crack  # noqa: E402
 from peri_cg.model.assembly import stiffness_parts  # noqa: E402
-from peri_cg.solvers.problem import solve  # noqa: E402
+from peri_cg.solvers.problem import Displacement, Problem, solve  # noqa: E402
 
 
 def example():
+    """(body, bonds, laws, problem, DOFs per node, title) of the case."""
+    if args.case == "block":
+        body = pc.grid([2.0, 1.0, 1.0], args.h)
+        crack = pc.PolygonCrack([[1.0, -0.1, -0.1], [1.0, 1.1, -0.1], [1.0, 1.1, 0.5], [1.0, -0.1, 0.5]])
+        bonds = pc.cut(body, pc.find_bonds(body, 2.015 * body.h), [crack])
+        x = body.points[:, 0]
+        problem = Problem([Displacement("left", np.flatnonzero(x < x.min() + 0.5 * body.h), [0.0, 0.0, 0.0]),
+                           Displacement("right", np.flatnonzero(x > x.max() - 0.5 * body.h), [1e-3, None, None])],
+                          body.volumes, 3, body.points)
+        return (body, bonds, pc.LPS.from_youngs(1.0e9, 0.25), problem, 3,
+                f"a 2 x 1 x 1 LPS block (nu = 0.25), h = {args.h}, a crack through half its height")
     if args.case == "bar":
-        return composite_bar_crack(spacing=0.025), "the seed's bar"
-    return (composite_bar_crack(spacing=1.0 / args.n, length=1.0, height=1.0, contrast=100.0),
-            f"a {args.n} x {args.n} plate, fibre contrast 100, edge crack")
+        ex, title = composite_bar_crack(spacing=0.025), "the seed's bar"
+    else:
+        ex = composite_bar_crack(spacing=1.0 / args.n, length=1.0, height=1.0, contrast=100.0)
+        title = f"a {args.n} x {args.n} plate, fibre contrast 100, edge crack"
+    return ex.body, ex.bonds, ex.materials, ex.problem, 2, title
 
 
 def variant(name):
@@ -72,13 +88,12 @@ def record(level, seconds, s, nonzeros0):
 
 
 def main():
-    ex, title = example()
-    body, problem = ex.body, ex.problem
-    K0 = level0_stiffness(ex)
-    parts = stiffness_parts(body, ex.bonds, ex.materials)
+    body, bonds, laws, problem, dof, title = example()
+    K0 = pc.stiffness(body, bonds, laws)
+    parts = stiffness_parts(body, bonds, laws)
     keep = problem.nodes_to_keep()
     comm = PETSc.COMM_SELF
-    base = coarsen(body, K0, 2, args.levels, keep, build=[])
+    base = coarsen(body, K0, dof, args.levels, keep, build=[])
     reference = solve(base[0], problem, comm)
     f0 = np.asarray(reference.forces["right"])
     level0 = record(base[0], 0.0, reference, base[0].nonzeros)
@@ -91,7 +106,7 @@ def main():
     print("|---|---:|---:|---|---:|---|---:|---:|---:|---:|---:|---:|---|")
     for name in args.variants:
         method, options = variant(name)
-        hierarchy = coarsen(body, K0, 2, args.levels, keep, method, parts=parts, build=[], **options)
+        hierarchy = coarsen(body, K0, dof, args.levels, keep, method, parts=parts, build=[], **options)
         hierarchy.load_solution = lambda level: solve(level, problem, comm).u.ravel()
         for m in args.only or range(1, args.levels + 1):
             t0 = time.perf_counter()

@@ -370,3 +370,18 @@ def test_a_tolerance_met_far_over_steps_back_to_the_radius_the_decay_predicts():
     built, stats = search_radius(lambda r: attempt(r) if r != 7 else (tried.append(7), ("level at 7", {
         "error_bound": 1e-5}))[1], 1e-6 * (1 + 1e-9), 1, discard=discarded.append, first=2, decay=0.15)
     assert built == "level at 9" and "level at 7" in discarded
+
+
+@pytest.mark.parametrize("method", ["localized", "probing"])
+def test_a_scene_builds_only_the_levels_it_solves(tmp_path, method, PETSc):
+    """solve_levels = [0, 2]: level 2 is built straight from level 0 and level 1 is never built
+    (these methods build every level from level 0), with level 2 the same as in a full run."""
+    data = plate_scene(method=method, radius=3)
+    data["outputs"]["solve_levels"] = [0, 2]
+    data["outputs"]["hierarchy_file"] = False
+    only = run_scene(data, tmp_path / "only")
+    assert [r["built"] for r in only["levels"]] == [True, False, True]
+    full = run_scene(plate_scene(method=method, radius=3), tmp_path / "full")
+    assert only["levels"][2]["nonzeros"] == full["levels"][2]["nonzeros"]
+    assert np.allclose(only["levels"][2]["end_forces"]["right"], full["levels"][2]["end_forces"]["right"],
+                       rtol=1e-12, atol=0)
