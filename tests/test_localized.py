@@ -385,3 +385,20 @@ def test_a_scene_builds_only_the_levels_it_solves(tmp_path, method, PETSc):
     assert only["levels"][2]["nonzeros"] == full["levels"][2]["nonzeros"]
     assert np.allclose(only["levels"][2]["end_forces"]["right"], full["levels"][2]["end_forces"]["right"],
                        rtol=1e-12, atol=0)
+
+
+def test_the_step_back_halves_the_gap_when_the_failing_bound_is_not_finite():
+    from peri_cg.coarsening.localized import search_radius
+
+    tried = []
+
+    def attempt(radius):
+        tried.append(radius)
+        return radius, {"error_bound": float("inf") if radius < 8 else 1e-12 * 0.1 ** (radius - 8)}
+
+    built, stats = search_radius(attempt, 1e-4, 1, first=4, decay=0.25)
+    assert tried == [4, 6, 8, 7] and built == 8  # no finite bound below 8: 7 halves the gap, fails, 8 stays
+    tried.clear()
+    built, _ = search_radius(lambda r: attempt(r) if r != 7 else (tried.append(7), (7, {"error_bound": 1e-5}))[1],
+                             1e-4, 1, first=4, decay=0.25)
+    assert built == 7

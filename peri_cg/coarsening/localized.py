@@ -301,8 +301,8 @@ def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "e
     `discard(built)` frees a rejected try (each is rejected before the next is built, but a
     passing one stays while the step back is tried). A radius that meets the tolerance more than
     BACK times over, above a failing one more than a cell below, is followed by one step back:
-    the radius that the decay measured between the two predicts, kept if it meets the tolerance
-    too (an error asked for is delivered within about BACK of it, not far below at many more
+    the radius that the decay measured between the two predicts (the middle one if the failing
+    bound is not finite), kept if it meets the tolerance too (an error asked for is delivered within about BACK of it, not far below at many more
     nonzeros). Returns (the chosen build, its bounds with `radii_tried`). The serial and the
     distributed localized methods search with it, so they choose the same radii."""
     bounds, radius, built = {}, first, None
@@ -314,11 +314,14 @@ def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "e
         if bound <= tolerance or radius >= MAX_RADIUS:
             break
         radius = min(MAX_RADIUS, max(predicted_radius(bounds, key, tolerance, decay, radius), radius + 1))
-    failed = [r for r in bounds if r < radius and np.isfinite(bounds[r][key]) and bounds[r][key] > tolerance]
+    failed = [r for r in bounds if r < radius and not bounds[r][key] <= tolerance]
     if bounds[radius][key] < tolerance / BACK and failed and max(failed) < radius - 1:
-        lower = max(failed)
-        rate = (bounds[radius][key] / bounds[lower][key]) ** (1.0 / (radius - lower)) if bounds[radius][key] > 0 else 0.02
-        back = lower + int(np.ceil(np.log(tolerance / bounds[lower][key]) / np.log(min(max(rate, 0.02), 0.8))))
+        lower, upper = max(failed), bounds[radius][key]
+        if np.isfinite(bounds[lower][key]) and upper > 0:
+            rate = min(max((upper / bounds[lower][key]) ** (1.0 / (radius - lower)), 0.02), 0.8)
+            back = lower + int(np.ceil(np.log(tolerance / bounds[lower][key]) / np.log(rate)))
+        else:  # no finite bound below: halve the gap
+            back = (lower + radius) // 2
         back = min(max(back, lower + 1), radius - 1)
         smaller, bounds[back] = attempt(back)
         if bounds[back][key] <= tolerance:
