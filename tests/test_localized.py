@@ -365,11 +365,11 @@ def test_a_tolerance_met_far_over_steps_back_to_the_radius_the_decay_predicts():
     built, stats = search_radius(attempt, 1e-6 * (1 + 1e-9), 1, discard=discarded.append, first=2, decay=0.15)
     assert tried == [2, 9, 7] and built == "level at 7" and stats["radii_tried"] == [2, 7, 9]
     assert sorted(discarded) == ["level at 2", "level at 9"]
-    # a bound that misses at the step back keeps the larger radius
+    # a bound that misses at the step back: a second step between the failing and the passing one
     tried.clear(), discarded.clear()
     built, stats = search_radius(lambda r: attempt(r) if r != 7 else (tried.append(7), ("level at 7", {
         "error_bound": 1e-5}))[1], 1e-6 * (1 + 1e-9), 1, discard=discarded.append, first=2, decay=0.15)
-    assert built == "level at 9" and "level at 7" in discarded
+    assert tried == [2, 9, 7, 8] and built == "level at 8" and {"level at 7", "level at 9"} <= set(discarded)
 
 
 @pytest.mark.parametrize("method", ["localized", "probing"])

@@ -58,7 +58,8 @@ MAX_RADIUS = 16
 DECAY = 0.15  # the bound's decay per cell of radius, before two radii are measured (plates: 0.12-0.15)
 DENSE_FRACTION = 0.25  # a level predicted to couple this share of its node pairs is built exact (`dense_anyway`)
 EXACT_BYTES = 2**28  # ... if its dense K^m fits in this (5,792 DOFs)
-BACK = 10  # a tolerance met this many times over is followed by one step back (`search_radius`)
+BACK = 10  # a tolerance met this many times over is followed by a step back (`search_radius`)
+BACK_STEPS = 2  # at most this many
 
 
 class Localized(Coarsener):
@@ -300,7 +301,8 @@ def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "e
     `attempt(radius)` builds the level at that radius and returns (what it built, its bounds);
     `discard(built)` frees a rejected try (each is rejected before the next is built, but a
     passing one stays while the step back is tried). A radius that meets the tolerance more than
-    BACK times over, above a failing one more than a cell below, is followed by one step back:
+    BACK times over, above a failing one more than a cell below, is followed by a step back (up to
+    BACK_STEPS, each between the largest failing radius and the smallest passing one):
     the radius that the decay measured between the two predicts (the middle one if the failing
     bound is not finite), kept if it meets the tolerance too (an error asked for is delivered within about BACK of it, not far below at many more
     nonzeros). Returns (the chosen build, its bounds with `radii_tried`). The serial and the
@@ -314,8 +316,10 @@ def search_radius(attempt, tolerance: float, m: int, discard=None, key: str = "e
         if bound <= tolerance or radius >= MAX_RADIUS:
             break
         radius = min(MAX_RADIUS, max(predicted_radius(bounds, key, tolerance, decay, radius), radius + 1))
-    failed = [r for r in bounds if r < radius and not bounds[r][key] <= tolerance]
-    if bounds[radius][key] < tolerance / BACK and failed and max(failed) < radius - 1:
+    for _ in range(BACK_STEPS):
+        failed = [r for r in bounds if r < radius and not bounds[r][key] <= tolerance]
+        if not (bounds[radius][key] < tolerance / BACK and failed and max(failed) < radius - 1):
+            break
         lower, upper = max(failed), bounds[radius][key]
         if np.isfinite(bounds[lower][key]) and upper > 0:
             rate = min(max((upper / bounds[lower][key]) ** (1.0 / (radius - lower)), 0.02), 0.8)
