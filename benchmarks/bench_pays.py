@@ -31,7 +31,7 @@ import petsc4py
 
 parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("--case", choices=("bar", "plate", "block"), default="bar")
-parser.add_argument("--h", type=float, default=0.0625, help="the block's spacing (0.0625: 28,611 DOFs)")
+parser.add_argument("--h", type=float, default=0.0625, help="the block's spacing (0.0625: 24,576 DOFs)")
 parser.add_argument("--n", type=int, default=100, help="the plate's nodes along each side")
 parser.add_argument("--tolerance", type=float, default=1e-6)
 parser.add_argument("--levels", type=int, default=3)

@@ -389,3 +389,5 @@ def test_a_level_denser_than_level_0_is_said_not_to_pay(tmp_path):
     assert noted == denser and 0 < len(denser) < 2, (noted, {m: r["nonzeros"] for m, r in rows.items()})
     for m in denser:
         assert rows[m]["nonzeros_vs_level_0"] == pytest.approx(rows[m]["nonzeros"] / rows[0]["nonzeros"])
+        note = next(n for n in report["notes"] if n.startswith(f"level {m}: ") and "denser than level 0" in n)
+        assert ("does not pay" in note) == (rows[m].get("break_even_loads") is None), (note, rows[m])

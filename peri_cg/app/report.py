@@ -106,12 +106,21 @@ def break_even_notes(levels: list[dict]) -> list[str]:
 
 
 def denser_notes(levels: list[dict]) -> list[str]:
-    """A note for each coarse level with more nonzeros than level 0: as a solver of one load it
-    does not pay (its factorization and solve cost more than level 0's), what it is for instead."""
-    return [f"level {r['level']}: {r['nonzeros']} nonzeros, {r['nonzeros_vs_level_0']:.1f}x level 0's: denser than "
-            f"level 0, so it does not pay as the solver of a load; its uses are C^m (the micromodulus), refinement "
-            f"to level 0 and a preconditioner's coarse level"
-            for r in levels if r["level"] > 0 and r.get("nonzeros_vs_level_0", 0.0) > 1.0]
+    """A note for each coarse level with more nonzeros than level 0: unless its measured
+    break-even says otherwise (a dense factorization of few DOFs can still beat level 0's sparse
+    one), it does not pay as the solver of a load; what it is for instead."""
+    notes = []
+    for r in levels:
+        if r["level"] == 0 or r.get("nonzeros_vs_level_0", 0.0) <= 1.0:
+            continue
+        head = f"level {r['level']}: {r['nonzeros']} nonzeros, {r['nonzeros_vs_level_0']:.1f}x level 0's: denser than level 0"
+        if r.get("break_even_loads") is not None:
+            notes.append(f"{head}, yet its factorization and loads are cheaper (it pays from {r['break_even_loads']} "
+                         f"loads, below)")
+        else:
+            notes.append(f"{head}, so it does not pay as the solver of a load; its uses are C^m (the micromodulus), "
+                         f"refinement to level 0 and a preconditioner's coarse level")
+    return notes
 
 
 def invariance_summary(levels: list[dict], plan) -> dict | None:
