@@ -433,6 +433,163 @@ def test_a_tampered_cache_is_rebuilt_in_a_run(good, tmp_path, capsys, caplog):
     assert not new["levels"][1]["reused_from_cache"]
 
 
+# --- a cache that is a hint, never a source of truth (issue 21) --------------------------------
+
+def stored_selection(good):
+    """The (nodes, volumes) per level of the base scene's own hierarchy file (built by the scene)."""
+    with np.load(good / "hierarchy.npz", allow_pickle=False) as a:
+        return [(a[f"level{m}/nodes"], a[f"level{m}/volumes"]) for m in range(int(a["n_levels"]))]
+
+
+def forged_localized(arrays):
+    """An exact file re-labelled 'localized': each coarse level's P = [I; 0] (the retained DOFs'
+    identity, zero at the floating ones) and K^m = P^T K^0 P, a Galerkin level that is not one."""
+    import scipy.sparse as sp
+
+    K0 = sp.csr_matrix((arrays["level0/K_data"], arrays["level0/K_indices"], arrays["level0/K_indptr"]),
+                       shape=tuple(arrays["level0/K_shape"]))
+    dof = int(arrays["level0/dof"])
+    arrays.pop("method/schur_from")
+    arrays["method"] = np.asarray("localized")
+    for m in range(1, int(arrays["n_levels"])):
+        kept = (dof * arrays[f"level{m}/nodes"][:, None] + np.arange(dof)).ravel()
+        P = sp.csr_matrix((np.ones(len(kept)), (kept, np.arange(len(kept)))), shape=(K0.shape[0], len(kept)))
+        arrays[f"level{m}/K"] = (P.T @ K0 @ P).toarray()
+        arrays.update({f"level{m}/transfer/P_data": P.data, f"level{m}/transfer/P_indices": P.indices,
+                       f"level{m}/transfer/P_indptr": P.indptr,
+                       f"level{m}/transfer/P_shape": np.asarray(P.shape, dtype=np.int64),
+                       f"level{m}/stats/error_bound": np.float64(1e-15)})
+
+
+def perturbed(name, relative):
+    """One entry of a level's K moved by `relative` times its largest entry (symmetric pair)."""
+    def change(arrays):
+        K = arrays[name].copy()
+        K[0, 1] += relative * np.abs(K).max()
+        K[1, 0] = K[0, 1]
+        arrays[name] = K
+    return change
+
+
+FORGED_CASES = [  # (change, method the scene asks for, words of the reason)
+    (forged_localized, "exact", "it claims method 'localized', the scene asks for method 'exact'"),
+    (forged_localized, "localized", "does not carry the rigid motions"),
+    (perturbed("level1/K", 1e-9), "exact", "level 1's operator does not match K^0"),
+    (perturbed("level2/K", 1e-9), "exact", "level 2's operator does not match K^0"),
+    (scaled("level1/volumes", 2.0), "exact", "level 1's volumes differ from the scene's selection"),
+    (scaled("level2/volumes", 1.0 + 1e-9), "exact", "level 2's volumes differ from the scene's selection"),
+    (lambda a: a.__setitem__("method/schur_from", np.asarray("previous_level")), "exact",
+     "the scene asks for method 'exact' (schur_from 'level_0')"),
+]
+
+
+@pytest.mark.parametrize("change, asked, reason", FORGED_CASES, ids=[f"forged{i}" for i in range(len(FORGED_CASES))])
+def test_a_forged_cache_is_rejected(good, tmp_path, caplog, change, asked, reason):
+    """Re-checksummed files that claim what the scene did not ask for, or hold values the scene's
+    K^0 and selection contradict: each rejected with its reason, in the list the run reports."""
+    from peri_cg.coarsening.exact import Exact
+    from peri_cg.coarsening.localized import Localized
+    from peri_cg.files.cache import load_hierarchy
+
+    model, K0, key = cache_inputs(good)
+    path = tampered(good, tmp_path, change)
+    rejected = []
+    method = Exact() if asked == "exact" else Localized()
+    with caplog.at_level(logging.INFO, logger="peri_cg.files.cache"):
+        assert load_hierarchy(path, str(np.load(path)["key"]), model.body, model.dof, 2, key, K0, seed=1,
+                              method=method, selection=stored_selection(good), rejected=rejected) is None
+    assert len(rejected) == 1 and reason in rejected[0], rejected
+    assert reason in caplog.text
+
+
+def test_the_untampered_cache_passes_every_new_check(good):
+    from peri_cg.coarsening.exact import Exact
+    from peri_cg.files.cache import load_hierarchy
+
+    model, K0, key = cache_inputs(good)
+    rejected = []
+    h = load_hierarchy(good / "hierarchy.npz", str(np.load(good / "hierarchy.npz")["key"]), model.body, model.dof,
+                       2, key, K0, seed=7, method=Exact(), selection=stored_selection(good), rejected=rejected)
+    assert h is not None and rejected == []
+    h.close()
+
+
+def test_the_probe_sees_a_perturbation_far_below_the_old_tolerance(good, tmp_path):
+    """The exact level's probe is at round-off: 1e-11 of max|K| in one entry is caught (the
+    former tolerance 1e-7 let 1e-9 pass), while the untouched file's residual is far below."""
+    from peri_cg.files.cache import load_hierarchy
+    from peri_cg.files.trust import PROBE_TOLERANCE
+
+    model, K0, key = cache_inputs(good)
+    path = tampered(good, tmp_path, perturbed("level1/K", 1e-11))
+    assert PROBE_TOLERANCE <= 1e-11
+    assert load_hierarchy(path, str(np.load(path)["key"]), model.body, model.dof, 2, key, K0, seed=3) is None
+
+
+@pytest.fixture(scope="module")
+def good_localized(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("good_localized")
+    scene = copy.deepcopy(BASE)
+    scene["coarsening"] = {"levels": 2, "method": "localized", "radius": 2}
+    out = directory / "out"
+    assert cli.main(["run", write_scene(directory, scene), "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_a_localized_cache_s_bound_is_recomputed_not_read(good_localized, tmp_path):
+    """A stored error bound of 1e-15 on a real localized level: the bound the run uses is the one
+    recomputed from K^0 and P (equal to the honest file's), not the file's claim."""
+    from peri_cg.coarsening.localized import Localized
+    from peri_cg.files.cache import load_hierarchy
+
+    model, K0, key = cache_inputs(good_localized)
+    honest = load_hierarchy(good_localized / "hierarchy.npz", str(np.load(good_localized / "hierarchy.npz")["key"]),
+                            model.body, model.dof, 2, key, K0, seed=2, method=Localized(radius=2))
+    path = tampered(good_localized, tmp_path, lambda a: a.__setitem__("level1/stats/error_bound", np.float64(1e-15)))
+    forged = load_hierarchy(path, str(np.load(path)["key"]), model.body, model.dof, 2, key, K0, seed=2,
+                            method=Localized(radius=2))
+    assert honest is not None and forged is not None
+    bound = honest.levels[1].stats["error_bound"]
+    assert bound > 1e-6 and forged.levels[1].stats["error_bound"] == pytest.approx(bound, rel=1e-10)
+    honest.close()
+    forged.close()
+
+
+def test_a_localized_cache_that_misses_the_tolerance_is_rebuilt(good_localized, tmp_path):
+    """The same file against a scene that asks for a tolerance its recomputed bound misses."""
+    from peri_cg.coarsening.localized import Localized
+    from peri_cg.files.cache import load_hierarchy
+
+    model, K0, key = cache_inputs(good_localized)
+    honest = good_localized / "hierarchy.npz"
+    rejected = []
+    method = Localized(radius=2)
+    method.operator_tolerance = 1e-14  # what the recomputed certificate is compared with
+    assert load_hierarchy(honest, str(np.load(honest)["key"]), model.body, model.dof, 2, key, K0, seed=2,
+                          method=method, rejected=rejected) is None
+    assert rejected and "recomputed bound" in rejected[0] and "misses the tolerance" in rejected[0], rejected
+
+
+@pytest.mark.parametrize("change, words", [
+    (forged_localized, "it claims method 'localized'"),
+    (scaled("level1/volumes", 2.0), "level 1's volumes differ from the scene's selection"),
+])
+def test_a_forged_cache_in_a_run_is_a_warning_in_report_json(good, tmp_path, capsys, change, words):
+    """The run rebuilds, answers as the untouched run did (left reaction included), and its
+    report.json says which file was not used and why."""
+    out = tmp_path / "out"
+    shutil.copytree(good, out)
+    shutil.copy(tampered(good, tmp_path, change), out / "hierarchy.npz")
+    got, err = run_cli(["run", str(good.parent / "scene.toml"), "--out", str(out), "--quiet"], capsys)
+    assert got == 0, err
+    new, old = (json.loads((d / "report.json").read_text()) for d in (out, good))
+    warnings = [w for w in new["warnings"] if "hierarchy cache" in w]
+    assert len(warnings) == 1 and words in warnings[0] and "rebuilt" in warnings[0], new["warnings"]
+    assert [r["end_forces"] for r in new["levels"]] == [r["end_forces"] for r in old["levels"]]
+    assert not any(r["reused_from_cache"] for r in new["levels"][1:])
+    assert new["coarsening"] == old["coarsening"] == "method 'exact' (schur_from 'level_0')"
+
+
 # --- the exact method's option schur_from and its deprecated name route --------------------------
 
 def test_the_old_key_route_still_runs_with_a_one_line_warning(good, tmp_path, capsys, caplog):

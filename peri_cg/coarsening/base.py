@@ -122,6 +122,11 @@ class Coarsener:
             op.destroy()
         self.built = []
 
+    def verify(self, hierarchy, m: int) -> str | None:
+        """Why level m of a hierarchy read from a cache file cannot be trusted, or None; it may
+        recompute the level's stats from K^0 in place. Default: nothing beyond the cache's probe."""
+        return None
+
     def transfer_from_cache(self, arrays: dict, m: int):
         """The transfer of level m from the arrays its `cache_arrays()` wrote (None: not cached)."""
         return None

@@ -43,6 +43,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from peri_cg.coarsening.base import Coarsener, LevelBuild, RowsOf, SparseTransfer, from_level_0, transfer_from_cache
@@ -51,6 +52,8 @@ from peri_cg.coarsening.exact import ExactTransfer
 from peri_cg.coarsening.layout import free_mask
 from peri_cg.coarsening.patches import Builder
 from peri_cg.errors import InputError
+from peri_cg.linalg.operator import SparseOperator
+from peri_cg.model.pieces import rigid_modes_matrix
 
 log = logging.getLogger(__name__)
 DEFAULT_RADIUS = 4
@@ -271,6 +274,43 @@ class Localized(Coarsener):
             return float(level.stats.get("error_bound", 0.0))
         return beyond_first_order(work_error_interval(hierarchy.levels[0].operator, level.transfer.P,
                                                       level.operator, free_mask(hierarchy, m), u, lam)[1])
+
+    def verify(self, hierarchy, m: int) -> str | None:
+        """A level read from a cache file, checked against K^0 rather than against itself: P's
+        retained rows the identity, P r = r for the rigid motions, and the certificate (and the
+        loads' interval, given `hierarchy.load_solution`) recomputed from K^0 and P into the
+        level's stats, the level refused if that misses the tolerance asked. A level built exact
+        (no P) is the cache probe's."""
+        level, level0, body = hierarchy.levels[m], hierarchy.levels[0], hierarchy.body
+        if level.transfer is None:
+            return None
+        P = level.transfer.P
+        kept = level0.dofs(level.nodes)
+        offset = P.row_block(kept).add(SparseOperator(sp.identity(len(kept), format="csr")), -1.0)
+        if offset.norm_inf() != 0.0:
+            return f"level {m}'s P is not the identity at its retained DOFs"
+        origin = np.zeros(body.dim)
+        R0 = rigid_modes_matrix(body.points, level0.dof, origin)
+        miss = np.abs(P @ rigid_modes_matrix(body.points[level.nodes], level0.dof, origin) - R0).max()
+        if not miss <= 1e-10 * np.abs(R0).max():
+            return f"level {m}'s P does not carry the rigid motions (P r - r up to {miss:.1e})"
+        free = free_mask(hierarchy, m)
+        KP = level0.operator.matmult(P)
+        try:
+            norm_R = KP.norm_upper(free)
+        finally:
+            KP.destroy()
+        lam, top = self.lambda_min(hierarchy, m, free), level.operator.largest_eigenvalue()
+        for stale in ("load_error_bound", "load_error_interval"):
+            level.stats.pop(stale, None)
+        level.stats.update(certificate(norm_R, lam, top), lambda_max=top)
+        if hierarchy.load_solution is not None and self.tolerance is not None:
+            level.stats.update(self.load_error(hierarchy, m, P, level.operator, lam))
+        key, asked = (("load_error_bound", self.tolerance) if "load_error_bound" in level.stats else
+                      ("error_bound", self.tolerance if self.tolerance is not None else self.operator_tolerance))
+        if asked is not None and not level.stats[key] <= asked:
+            return f"level {m}'s recomputed bound {level.stats[key]:.1e} misses the tolerance {asked:.0e}"
+        return None
 
     def transfer_from_cache(self, arrays: dict, m: int) -> SparseTransfer:
         return transfer_from_cache(arrays, m)

@@ -244,20 +244,28 @@ def save_hierarchy(path, hierarchy: Hierarchy, key: str, model_key: str | None =
 
 
 def load_hierarchy(path, key: str, body: Body, dof: int | None = None, levels: int | None = None,
-                   model_key: str | None = None, K0=None, seed: int = 0) -> Hierarchy | None:
+                   model_key: str | None = None, K0=None, seed: int = 0, method=None, selection=None,
+                   rejected: list | None = None, load_solution=None) -> Hierarchy | None:
     """The hierarchy cached at `path` for `key`, or None (logged) if it cannot be trusted.
 
     Before anything is decompressed the archive's headers must fit the body (and `dof`, and the
     scene's `levels` + 1 levels); after the checksum its values must be finite and consistent; with
     `model_key` it must have been built from the same model, and with `K0` each coarse level must
-    pass a random probe against K^0 (files/trust.py). A missing file is logged at INFO, a rejected
-    one at WARNING (the run then rebuilds it)."""
+    pass a random probe against K^0 (files/trust.py). A file is a hint, not a source of truth:
+    with `method` (the scene's) a file whose method or options differ is rejected; with
+    `selection` (the scene's (nodes, volumes) per level, `coarsening.selection.level_nodes`) its
+    node sets and volumes must be those; and each sparse level's P and bounds are verified and
+    recomputed from K^0 by the method itself (`Coarsener.verify`). A missing file is logged at
+    INFO, a rejected one at WARNING and its reason appended to `rejected` (the run then rebuilds it
+    and says so in its report)."""
     from peri_cg.files import trust
 
     path = Path(path)
 
     def reject(reason: str):
         (log.info if reason == "no such file" else log.warning)("hierarchy cache %s not used: %s", path, reason)
+        if rejected is not None and reason != "no such file":
+            rejected.append(reason)
         return None
 
     if not path.is_file():
@@ -280,7 +288,10 @@ def load_hierarchy(path, key: str, body: Body, dof: int | None = None, levels: i
         if checksum(arrays) != stored_sum:
             return reject("checksum mismatch")
         stored_levels = [_level(arrays, m) for m in range(int(arrays["n_levels"]))]
-        method = _method(arrays)
+        stored_method = _method(arrays)
+        if method is not None and stored_method.describe() != method.describe():
+            return reject(f"it claims {stored_method.describe()}, the scene asks for {method.describe()}")
+        method = method if method is not None else stored_method  # the scene's own object verifies
         for m, level in enumerate(stored_levels):
             fields = _fields(arrays, f"level{m}/transfer/")
             level.transfer = method.transfer_from_cache(fields, m) if fields else None
@@ -291,14 +302,19 @@ def load_hierarchy(path, key: str, body: Body, dof: int | None = None, levels: i
     if not stored_levels or stored_levels[0].n_nodes != body.n_nodes:
         return reject(f"level 0 has {stored_levels[0].n_nodes if stored_levels else 0} nodes, the body "
                       f"{body.n_nodes}")
-    reason = trust.check_contents(stored_levels, dof)
+    reason = trust.check_contents(stored_levels, dof) or (
+        trust.check_selection(stored_levels, selection) if selection is not None else None)
     if model_key is not None and str(arrays.get("model_key", "")) != model_key:
         reason = reason or "built from another model (its content key differs: body, bonds, laws or K^0)"
     if reason:
         return reject(reason)
     try:
         hierarchy = Hierarchy(body, stored_levels, method)
+        hierarchy.load_solution = load_solution  # a tolerance of the scene's loads is verified on them
         reason = trust.probe(hierarchy, K0, seed) if K0 is not None else None
+        for lev in hierarchy.levels[1:]:
+            if reason is None and K0 is not None and lev.operator is not None:
+                reason = method.verify(hierarchy, lev.index)
     except (ValueError, IndexError, TypeError, ArithmeticError, PeriCGError) as error:
         return reject(f"its levels cannot be used ({type(error).__name__}: {error})")
     if reason:

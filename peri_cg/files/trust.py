@@ -9,12 +9,16 @@
 * `model_key(model, K0)` hashes what the hierarchy was built from: the body's points, volumes and
   materials, the bonds, the laws and K^0's CSR arrays; the cache stores it and a run compares it
   with its own.
+* `check_selection(levels, selection)`: the node sets and volumes are the scene's own selection.
 * `probe(hierarchy, K0, seed)` checks that level 0 holds K^0 itself (its CSR arrays), then each
   built coarse level against K^0 with a random vector v:
   for the exact method K^m v = (K^0 S v)_c (S v the cached transfer's prolongation, one level-0
   solve per level; c the level's DOFs within level 0), for a Galerkin method (localized)
   K^m v = P^T K^0 P v with the cached P (no solve), and a localized level's error_bound must be
-  finite and >= 0. A tampered level (K scaled by 2) misses by O(1), round-off by about 1e-12.
+  finite and >= 0. A tampered level (K scaled by 2) misses by O(1), round-off by about 1e-15.
+  A Galerkin level's P itself is then verified by its method (`Coarsener.verify`: its identity
+  rows, rigid motions and certificate recomputed from K^0), since the probe only shows K^m is
+  the Galerkin product of the stored P.
 
 Each returns None when the cache is fine, or the reason it is not (logged by the caller, which
 then rebuilds).
@@ -31,8 +35,11 @@ from numpy.lib import format as npy_format
 
 from peri_cg.linalg.blocks import storage_problem
 
-# A probe whose relative residual exceeds this rejects the level (round-off is near 1e-12).
-PROBE_TOLERANCE = 1e-7
+# A probe whose relative residual exceeds this rejects the level. Measured round-off: 4e-16 to
+# 7e-16 on the seed's bar's exact levels at stiffness contrasts 10 to 1e8 (one solve with a fresh
+# factorization of K_ff against MUMPS's Schur complement); a level perturbed by 1e-9 of its largest
+# entry misses by more. A false rejection only rebuilds the level.
+PROBE_TOLERANCE = 1e-12
 
 
 def _headers(path) -> dict:
@@ -106,6 +113,20 @@ def check_contents(levels, dof: int | None) -> str | None:
         bound = lev.stats.get("error_bound") if lev.stats else None
         if bound is not None and not (np.isfinite(bound) and bound >= 0):
             return f"level {lev.index}'s error_bound {bound} is not finite and >= 0"
+    return None
+
+
+def check_selection(levels, selection) -> str | None:
+    """The stored node sets and volumes against the scene's own selection (recomputed: cheap
+    against any level's build): a file's volumes or nodes are never taken on trust."""
+    if len(selection) != len(levels):
+        return f"it holds {len(levels)} levels, the scene's selection {len(selection)}"
+    for lev, (nodes, volumes) in zip(levels, selection):
+        if len(lev.nodes) != len(nodes) or np.any(np.asarray(lev.nodes) != nodes):
+            return f"level {lev.index}'s node set is not the scene's selection"
+        if not np.allclose(lev.volumes, volumes, rtol=1e-12, atol=0.0):
+            worst = float(np.max(np.abs(np.asarray(lev.volumes) - volumes) / np.abs(volumes)))
+            return f"level {lev.index}'s volumes differ from the scene's selection (relative {worst:.1e})"
     return None
 
 

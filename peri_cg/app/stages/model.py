@@ -111,13 +111,17 @@ def run_model(context: Context) -> None:
 
 def load_cache(context: Context):
     """The cached hierarchy if it proves itself (files/trust.py): its headers fit the model, its content
-    key is the model's (K^0 is assembled for it, and kept for the assemble stage), and every built
-    level passes a random probe against K^0. Otherwise None, the reason logged."""
+    key is the model's (K^0 is assembled for it, and kept for the assemble stage), its method and
+    options are the scene's, its node sets and volumes the scene's selection, every built level
+    passes a random probe against K^0 and its method's own verification (files/cache.py). Otherwise
+    None, and the reason is a warning of the run."""
     import secrets
 
+    from peri_cg.coarsening.selection import level_nodes
     from peri_cg.files import cache as io
     from peri_cg.files.trust import model_key
     from peri_cg.model.assembly import stiffness
+    from peri_cg.model.pieces import components
 
     model = context.model
     context.K0 = stiffness(model.body, model.bonds, model.materials, model.mixing)
@@ -125,8 +129,17 @@ def load_cache(context: Context):
     seed = secrets.randbits(63) if context.rank0 else None
     if context.comm.getSize() > 1:  # the same probe on every rank
         seed = context.comm.tompi4py().bcast(seed, root=0)
-    return io.load_hierarchy(context.cache, context.key, model.body, dof=model.dof, levels=context.plan.levels,
-                             model_key=context.model_key, K0=context.K0, seed=seed)
+    plan, rejected = context.plan, []
+    selection = level_nodes(model.body, plan.levels, context.keep, components(context.K0, model.dof)[1], model.dof,
+                            plan.coarsening.floating)
+    cached = io.load_hierarchy(context.cache, context.key, model.body, dof=model.dof, levels=plan.levels,
+                               model_key=context.model_key, K0=context.K0, seed=seed, method=context.method,
+                               selection=selection, rejected=rejected,
+                               load_solution=load_solver(model.problem, context.comm) if model.problem.conditions
+                               else None)
+    for reason in rejected:
+        context.warn(f"hierarchy cache {context.cache} not used ({reason}): rebuilt")
+    return cached
 
 
 def guard_resources(context: Context) -> None:
