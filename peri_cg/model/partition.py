@@ -109,8 +109,9 @@ def distributed_stiffness(local: LocalModel, n_nodes: int, materials, comm, mixi
     block size = DOFs per node; the rigid motions (the constant for diffusion) are its
     near-nullspace."""
     dof = dofs_per_node(next(iter(resolve(materials, local.body.material).values())), local.body.dim)
-    rows = stiffness(local.body, local.bonds, materials, mixing, rows=(0, local.n_owned))
-    rows = sp.csr_matrix((rows.data, local.global_dofs(rows.indices, dof), rows.indptr),
+    body, bonds, nodes, first = in_global_order(local)
+    rows = stiffness(body, bonds, materials, mixing, rows=(first, first + local.n_owned))
+    rows = sp.csr_matrix((rows.data, dof * nodes[rows.indices // dof] + rows.indices % dof, rows.indptr),
                          shape=(rows.shape[0], n_nodes * dof))
     A = petsc.matrix_from_rows(rows, n_nodes * dof, dof, comm, mat_type)
     if prefix:
@@ -118,6 +119,26 @@ def distributed_stiffness(local: LocalModel, n_nodes: int, materials, comm, mixi
     with petsc.destroying(rigid_nullspace(local.body.points[: local.n_owned], dof, A)) as modes:
         A.setNearNullSpace(modes)
     return A
+
+
+def in_global_order(local: LocalModel) -> tuple[Body, Bonds, np.ndarray, int]:
+    """(body, bonds, global index of each node, local index of the first owned node) of `local`
+    renumbered in ascending global order, its bonds sorted as `find_bonds` sorts the whole body's.
+
+    The assembly sums each entry of K^0 over the families and bonds in their order; in this order
+    it adds the same terms in the same order as the serial assembly of the whole body, so that an
+    entry that cancels exactly there (LPS: an xy coupling of a symmetric family) cancels here
+    too, and is dropped as there: the same entries, bit for bit, and the same nonzero count
+    (without it, round-off of the other order kept ~1e-20 |K| entries the serial K drops)."""
+    order = np.argsort(local.nodes, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    pairs = np.sort(rank[local.bonds.pairs], axis=1)
+    bond_order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    bonds = dataclasses.replace(local.bonds, pairs=pairs[bond_order], weights=local.bonds.weights[bond_order])
+    nodes = local.nodes[order]
+    first = int(np.searchsorted(nodes, local.nodes[0])) if local.n_owned else 0
+    return local.body.subset(order), bonds, nodes, first
 
 
 def rigid_nullspace(owned_points: np.ndarray, dof: int, A):
