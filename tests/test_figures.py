@@ -48,7 +48,7 @@ def scene_3d():
 
 
 @pytest.mark.parametrize("make, files", [(scene_1d, ["micromodulus.png", "displacement.png"]),
-                                         (scene_2d_square, ["micromodulus.png", "displacement.png"]),
+                                         (scene_2d_square, ["micromodulus.png", "temperature.png"]),
                                          (scene_3d, ["micromodulus.png"])], ids=["1d", "2d-square", "3d"])
 def test_figures_are_drawn_in_every_dimension(tmp_path, make, files):
     from petsc4py import PETSc
@@ -66,7 +66,7 @@ def test_component_names():
     from peri_cg.app.stages.figures import component_name
 
     model = scenes.build(scenes.parse(scene_2d_square()))
-    assert component_name(model, 0) == ("temperature", "K")
+    assert component_name(model, 0) == ("temperature", "")  # no unit: the scene has none for temperatures
     model = scenes.build(scenes.parse(scene_1d()))
     assert component_name(model, 0) == ("u_x", "m")
 

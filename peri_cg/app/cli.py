@@ -239,6 +239,8 @@ def cmd_verify(args) -> int:
 
 @_scene_command
 def cmd_check(args) -> int:
+    import logging
+
     from peri_cg.app import pipeline
     from peri_cg.app import scene
 
@@ -248,6 +250,8 @@ def cmd_check(args) -> int:
     runner = pipeline.Runner(loaded, args.out)
     collective(_comm(), lambda: check_writable(runner.plan.out_dir))
     model = scene.build(loaded)
+    for text in model.deprecated:  # deprecated boundary keys: on stderr (a run lists them in report.json's warnings)
+        logging.getLogger("peri_cg.app.cli").warning("%s", text)
     runner.check_outputs(model)
     sizes = _estimates(runner, model)
     _print(f"{args.scene}: ok: {model.body.n_nodes} nodes, {model.bonds.n_bonds} bonds, {model.dof} DOF(s) per "

@@ -21,12 +21,14 @@ def collect(context) -> dict:
         f"differs by this level's approximation): {r['exact_on_one_process']}" for r in levels
         if r.get("exact_on_one_process")]
     notes = list(context.notes) + denser_notes(levels) + exact + break_even_notes(levels)
+    physics = getattr(model, "physics", "solid")
     return {
         "scene": scene.name, "source": scene.source, "scene_sha256": scene.digest,
         "versions": environment(), "ranks": context.comm.getSize(),
         "petsc_options": PETSc.Options().getAll(),
         "model": {"nodes": model.body.n_nodes, "bonds": context.n_bonds, "dof": model.dof,
-                  "horizon": model.horizon, "dimension": model.body.dim},
+                  "horizon": model.horizon, "dimension": model.body.dim, "physics": physics,
+                  "field": words(physics)["field"], "end_forces": words(physics)["end"]},
         "parallel": {"route": context.plan.route, "rows_per_rank": rows_per_rank(context)},
         "stages": [dataclasses.asdict(s) for s in context.records],
         "estimates": context.estimates,
@@ -38,10 +40,24 @@ def collect(context) -> dict:
         "dynamics": context.dynamics,
         "coarsening": hierarchy.method.describe(),
         "counts": dict(hierarchy.counts),
-        "warnings": list(context.warnings),
+        "warnings": list(context.warnings) + [w for w in getattr(model, "deprecated", ()) if w not in context.warnings],
         "notes": notes,
         "files": sorted(set(context.files) | {"report.json", "report.md"}),
     }
+
+
+def words(physics: str) -> dict:
+    """The words of a physics ("solid", "diffusion"): app/build.py WORDS. report.json keeps its keys
+    for every physics (`end_forces` holds a diffusion scene's heat rates, `max_abs_displacement` its
+    largest |T|); its `model.physics`, `model.field` and `model.end_forces` say what they measure,
+    and report.md speaks the physics' words."""
+    from peri_cg.app.build import WORDS
+
+    return WORDS.get(physics, WORDS["solid"])
+
+
+def _words(report: dict) -> dict:
+    return words((report.get("model") or {}).get("physics", "solid"))
 
 
 def rows_per_rank(context) -> list[int] | None:
@@ -168,8 +184,9 @@ def heading(report: dict) -> list[str]:
 
 def levels_table(report: dict) -> list[str]:
     method = [f"Coarsening: {report['coarsening']}.", ""] if report.get("coarsening") else []
-    lines = [""] + method + ["| level | nodes | DOFs | nonzeros | build s | solve s | max rel du vs level 0 | rel dF vs level 0 | "
-             "error bound |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    w = _words(report)
+    lines = [""] + method + [f"| level | nodes | DOFs | nonzeros | build s | solve s | max rel {w['delta_field']} vs level 0 | "
+                             f"rel {w['delta_end']} vs level 0 | error bound |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in report["levels"]:
         def fmt(key, spec):
             return format(r[key], spec) if key in r else "-"
@@ -203,7 +220,10 @@ def end_forces(report: dict) -> list[str]:
     if not forces:
         return []
     names = forces[0]["end_forces"]
-    lines = ["", "End forces (force each boundary condition applies to the body):", "",
+    w = _words(report)
+    title = ("End forces (force each boundary condition applies to the body):" if w["end"] == "force" else
+             f"{w['ends'].capitalize()} ({w['end']} each boundary condition puts into the body):")
+    lines = ["", title, "",
              "| level | " + " | ".join(names) + " |", "|---:|" + "---|" * len(names)]
     for r in forces:
         lines.append(f"| {r['level']} | " + " | ".join(
@@ -215,8 +235,11 @@ def invariance(report: dict) -> list[str]:
     inv = report.get("invariance")
     if not inv:
         return []
-    return ["", f"Invariance: max_rel_displacement_diff = {inv['max_rel_displacement_diff']:.3e}, "
-                f"max_rel_end_force_diff = {inv['max_rel_end_force_diff']:.3e} "
+    w = _words(report)
+    field, end = (("max_rel_displacement_diff", "max_rel_end_force_diff") if w["end"] == "force" else
+                  (f"max rel {w['field']} diff", f"max rel {w['ends'][:-1]} diff"))
+    return ["", f"Invariance: {field} = {inv['max_rel_displacement_diff']:.3e}, "
+                f"{end} = {inv['max_rel_end_force_diff']:.3e} "
                 f"({'pass' if inv['passed'] else 'FAIL'} at tolerance {inv['tolerance']:.0e})"]
 
 
@@ -226,7 +249,8 @@ def refinement(report: dict) -> list[str]:
         return []
     diff = r.get("max_rel_displacement_diff")
     return ["", "Refinement to level 0 in a region (outputs.refine):", "",
-            "| from level | level-0 nodes in the region | max rel du vs the level-0 solve |", "|---:|---:|---:|",
+            f"| from level | level-0 nodes in the region | max rel {_words(report)['delta_field']} vs the level-0 solve |",
+            "|---:|---:|---:|",
             f"| {r['from_level']} | {r['nodes']} | {format(diff, '.2e') if diff is not None else '-'} |"]
 
 

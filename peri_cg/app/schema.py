@@ -57,8 +57,12 @@ SCHEMA: dict[str, Any] = {
     "crack": ([{"point": (list, False, None), "segment": (list, False, None), "polygon": (list, False, None)}],
               False),
     "region": ([dict(name=(str, True, None), **REGION)], False),
+    # A solid's keys (displacement, force, force_density) and a diffusion scene's (temperature,
+    # heat_rate, heat_source); app/build.py `boundary_conditions` takes those of the scene's law.
     "boundary": ([{"region": (str, True, None), "displacement": (list, False, None), "force": (list, False, None),
-                   "force_density": (list, False, None)}], False),
+                   "force_density": (list, False, None), "temperature": (list, False, None),
+                   "heat_rate": (list, False, None), "heat_source": (list, False, None),
+                   "heat_flux": (list, False, None)}], False),
     # The common keys; the chosen method's own keys (its SCHEMA) are added by `coarsening_schema`.
     "coarsening": ({"levels": (int, True, None), "method": (str, False, tuple(scene_methods())),
                     "keep": (list, False, None), "floating": (str, False, FLOATING)}, False),

@@ -30,12 +30,20 @@ def slice_of(model, through=None) -> dict:
 
 
 def component_name(model, a: int) -> tuple[str, str]:
-    """(name, unit) of the solved field's component a: u_x, u_y, u_z, or the temperature (diffusion)."""
-    from peri_cg.model.materials import Diffusion
+    """(name, unit) of the solved field's component a: u_x, u_y, u_z in m (the shipped scenes' SI
+    length), or the temperature (diffusion) with no unit: a scene does not say whether its
+    temperatures are kelvin or degrees, so none is printed (app/build.py WORDS)."""
+    from peri_cg.app.build import WORDS
 
-    if all(isinstance(law, Diffusion) for law in model.materials.values()):
-        return "temperature", "K"
-    return f"u_{'xyz'[a]}", "m"
+    words = WORDS[getattr(model, "physics", "solid")]
+    if words["field"] != "displacement":
+        return words["field"], words["unit"]
+    return f"u_{'xyz'[a]}", words["unit"]
+
+
+def labelled(name: str, unit: str) -> str:
+    """A colour bar's label: the name, then the unit in brackets where there is one."""
+    return f"{name} [{unit}]" if unit else name
 
 
 def run_micromodulus_figure(context: Context) -> None:
@@ -51,14 +59,16 @@ def run_micromodulus_figure(context: Context) -> None:
     titles = [f"level {m}: {len(p)} nodes" for m, p in enumerate(points)]
     marker = model.body.points[x0]
     context.write("micromodulus.png", lambda path: level_panels(
-        points, values, titles, path, "log10 |C^m(x, q)|" + (" (C in N/m^7)" if component_name(model, 0)[1] == "m"
-                                                             else ""), marker=marker,
+        points, values, titles, path, "log10 |C^m(x, q)|" + (" (C in N/m^7)" if getattr(model, "physics", "solid")
+                                                             == "solid" else ""), marker=marker,
         crack=first_crack(model), zero_label="C = 0 (no bond to x)", spacing=model.body.h, shared=False,
         **slice_of(model, marker)))
 
 
 def run_displacement_figure(context: Context) -> None:
-    """u_component^m (or the temperature) for the solved levels, one colour scale for all."""
+    """u_component^m (or the temperature) for the solved levels, one colour scale for all:
+    displacement.png, or temperature.png for a diffusion scene (app/build.py WORDS)."""
+    from peri_cg.app.build import WORDS
     from peri_cg.app.plot import level_panels
 
     model, solutions = context.model, context.solutions
@@ -68,8 +78,8 @@ def run_displacement_figure(context: Context) -> None:
     values = [solutions[m].u[:, a] for m in levels]
     name, unit = component_name(model, a)
     titles = [f"level {m}: {len(p)} nodes, {name}" for m, p in zip(levels, points)]
-    context.write("displacement.png", lambda path: level_panels(
-        points, values, titles, path, f"{name} [{unit}]", crack=first_crack(model), spacing=model.body.h,
+    context.write(WORDS[getattr(model, "physics", "solid")]["figure"], lambda path: level_panels(
+        points, values, titles, path, labelled(name, unit), crack=first_crack(model), spacing=model.body.h,
         **slice_of(model)))
 
 

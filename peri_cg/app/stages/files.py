@@ -6,6 +6,15 @@ import numpy as np
 from peri_cg.app.stages.base import Context, Stage
 
 
+def field(model, u: np.ndarray) -> tuple[str, np.ndarray]:
+    """The VTU point data of a solution: "displacement" (n, dim) for a solid, padded to 3 components
+    by write_vtu; "temperature" (n,), a scalar, for a diffusion scene (app/build.py WORDS)."""
+    from peri_cg.app.build import WORDS
+
+    name = WORDS[getattr(model, "physics", "solid")]["field"]
+    return name, (u if name == "displacement" else np.asarray(u).reshape(len(u), -1)[:, 0])
+
+
 def run_vtu(context: Context) -> None:
     from peri_cg.files import cache as io
 
@@ -13,14 +22,15 @@ def run_vtu(context: Context) -> None:
     entries = []
     for m, s in sorted(context.solutions.items()):
         lev = hierarchy[m]
-        data = {"displacement": s.u, "volume": lev.volumes, "material": body.material[lev.nodes], "node_id": lev.nodes}
+        data = dict([field(context.model, s.u)], volume=lev.volumes, material=body.material[lev.nodes],
+                    node_id=lev.nodes)
         name = f"level_{m}.vtu"
         context.write(name, lambda path, data=data, lev=lev: io.write_vtu(path, body.points[lev.nodes], data))
         entries.append((m, name))
     if context.refined is not None:
         nodes = np.flatnonzero(np.isfinite(context.refined[:, 0]))
-        data = {"displacement": context.refined[nodes], "node_id": nodes, "volume": body.volumes[nodes],
-                "material": body.material[nodes]}
+        data = dict([field(context.model, context.refined[nodes])], node_id=nodes, volume=body.volumes[nodes],
+                    material=body.material[nodes])
         context.write("refined_level_0.vtu", lambda path: io.write_vtu(path, body.points[nodes], data))
     context.write("levels.pvd", lambda path: io.write_pvd(path, entries))
 
