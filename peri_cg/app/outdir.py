@@ -6,6 +6,9 @@
 
 * `check` (before any work): the location must be a directory or creatable: not an existing file,
   not under a file, on a writable file system. An `OutputError` (exit code 2) otherwise.
+* A symbolic link (the location, or a directory on its path) is followed: the run writes into the
+  directory the link points to, and the link stays as it was (the swap renames the target, never
+  the link, so no `.<name>.old-*` link is left behind).
 * A lock, ``fcntl.flock`` on ``.<name>.lock`` next to the directory, keeps two runs out of one
   directory: the second is refused at once, naming the lock.
 * The run writes into ``.<name>.staging-<pid>-<token>`` (a sibling: same file system, so the swap
@@ -62,7 +65,7 @@ def collective(comm, action):
 
 def check_writable(target: str) -> None:
     """OutputError unless `target` is, or can be made, a directory this process can write."""
-    target = os.path.abspath(target)
+    target = os.path.realpath(target)  # a symbolic link: its target is the output directory
     if os.path.exists(target) and not os.path.isdir(target):
         raise OutputError(f"{target}: the output location is an existing file, not a directory; give --out a "
                           f"directory")
@@ -82,7 +85,7 @@ def check_writable(target: str) -> None:
 
 class OutputDir:
     def __init__(self, target: str, comm=None):
-        self.target = os.path.abspath(target)
+        self.target = os.path.realpath(target)  # through symbolic links: the link itself is never replaced
         self.comm = comm
         parent, name = os.path.split(self.target)
         self.parent, self.name = parent, name
@@ -119,7 +122,10 @@ class OutputDir:
         if old and not os.path.exists(self.target):  # killed between the two renames of a commit
             os.rename(old.pop(), self.target)
         for path in old + glob.glob(os.path.join(glob.escape(self.parent), f".{glob.escape(self.name)}.staging-*")):
-            shutil.rmtree(path, ignore_errors=True)
+            if os.path.islink(path):  # left by a version that swapped a linked --out (rmtree refuses links)
+                os.unlink(path)
+            else:
+                shutil.rmtree(path, ignore_errors=True)
         if os.path.isdir(self.target):
             for part in glob.glob(os.path.join(glob.escape(self.target), ".*.part")):
                 with contextlib.suppress(OSError):
