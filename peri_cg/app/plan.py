@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 import warnings
 
 from peri_cg.app.scene import Scene
@@ -86,6 +87,7 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
     """Which stages the scene's outputs need (checked against the coarsening levels), and the
     route of a run on `ranks` ranks."""
     outputs = scene.section("outputs")
+    check_name(scene)
     spec = coarsening_spec(scene)  # the method and its options, before anything runs
     levels = spec.levels
     invariance = bool(outputs.get("invariance", False)) or force_invariance
@@ -144,6 +146,25 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
     plan.coarsening = spec
     plan.route, plan.route_note = route(scene, plan, ranks)
     return plan
+
+
+def check_name(scene: Scene) -> None:
+    """scene.name names the default output directory out/<name>: one plain directory name, so that
+    the files stay inside out/ (no ``/`` or ``\\``, not ``..``), are not hidden (no leading dot) and
+    can be created (no control character, at most 255 bytes). A SceneError naming the field and a fix."""
+    name = scene.name
+    problems = [text for bad, text in (
+        (not name.strip(), "it is empty"),
+        ("/" in name or "\\" in name, "a '/' or '\\' would put the files outside out/"),
+        (name.startswith("."), "a leading dot ('..', '.name') would put the files outside out/ or hide them"),
+        (any(ord(c) < 32 or ord(c) == 127 for c in name), "it holds a control character"),
+        (len(name.encode("utf-8", "surrogatepass")) > 255, "it is longer than a file name may be (255 bytes)"))
+        if bad]
+    if not problems:
+        return
+    fixed = re.sub(r"[/\\\x00-\x1f\x7f]+", "_", name).lstrip(".").strip()[:64] or "scene"
+    raise scene.error("scene.name", f"{name!r} names the output directory out/<name> and {problems[0]}; give a plain "
+                                    f"name, e.g. name = {fixed!r} (or choose the directory with [outputs] dir or --out)")
 
 
 def route(scene: Scene, plan: Plan, ranks: int) -> tuple[str, str]:
