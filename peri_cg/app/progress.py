@@ -1,16 +1,123 @@
 """Progress of the long stages (level builds, spectra, sweeps) on rank 0, with the time left.
 
-`progress(items, what, comm)` is tqdm over `items`: drawn on stderr of rank 0 only, and only when
-stderr is a terminal (quiet in logs, pipes and tests); its estimate of the time left is tqdm's,
-from the items done so far.
+`progress(items, what, comm)` iterates over `items` and shows how far it got, on rank 0 only:
+
+* on a terminal (stderr is a tty): a tqdm bar, with tqdm's estimate of the time left;
+* otherwise (a log file, a pipe, a batch job): plain lines through the ``peri_cg.app.progress``
+  logger (so ``peri-cg: ...`` on stderr at the INFO level, silenced by ``--quiet``), one when an
+  item is done at least `interval` seconds or a tenth of the items after the last line, and, while
+  an item runs, one every `interval` seconds (a heartbeat from a timer thread: a 60 s level build
+  shows 6 lines, not a silent minute):
+
+      peri-cg: coarsen: 1/3 levels done, 12 s elapsed, about 24 s left
+      peri-cg: coarsen: 1/3 levels done, the next running for 10 s, 22 s elapsed
+
+The timer thread only logs (no MPI, no PETSc), and stops when the iteration ends however it ends.
 """
 from __future__ import annotations
 
+import logging
 import sys
+import threading
+import time
+
+log = logging.getLogger(__name__)
+
+INTERVAL = 10.0  # seconds between plain lines
 
 
-def progress(items, what: str, comm=None, unit: str = "level"):
-    from tqdm import tqdm
+def progress(items, what: str, comm=None, unit: str = "level", interval: float | None = None, stream=None):
+    """`items`, with their progress shown on rank 0 of `comm` (a bar on a terminal, else plain lines)."""
+    stream = sys.stderr if stream is None else stream
+    if comm is not None and comm.getRank() != 0:
+        return Plain(items, what, unit, interval, quiet=True)
+    if _is_terminal(stream):
+        from tqdm import tqdm
 
-    quiet = not sys.stderr.isatty() or (comm is not None and comm.getRank() != 0)
-    return tqdm(items, desc=f"peri-cg: {what}", unit=unit, disable=quiet, leave=False, file=sys.stderr)
+        return tqdm(items, desc=f"peri-cg: {what}", unit=unit, leave=False, file=stream)
+    return Plain(items, what, unit, interval)
+
+
+def _is_terminal(stream) -> bool:
+    try:
+        return bool(stream.isatty())
+    except (AttributeError, ValueError):  # a closed or a fake stream
+        return False
+
+
+def _seconds(t: float) -> str:
+    return f"{t:.1f} s" if t < 10 else f"{t:.0f} s" if t < 120 else f"{t / 60:.1f} min"
+
+
+class Plain:
+    """Iterates over `items` and logs plain progress lines (see the module docstring); `disable`
+    is True as tqdm's (no bar is drawn), `lines` keeps what it logged."""
+
+    disable = True
+
+    def __init__(self, items, what: str, unit: str = "level", interval: float | None = None, quiet: bool = False):
+        self.items, self.what, self.unit = items, what, unit
+        self.interval = INTERVAL if interval is None else float(interval)
+        self.quiet = quiet
+        self.lines: list[str] = []
+        try:
+            self.total = len(items)
+        except TypeError:
+            self.total = None
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _emit(self, text: str) -> None:
+        line = f"{self.what}: {text}"
+        self.lines.append(line)
+        log.info("%s", line)
+
+    def _units(self, n) -> str:
+        return self.unit if n == 1 else f"{self.unit}s"
+
+    def __iter__(self):
+        if self.quiet or self.total == 0:
+            yield from self.items
+            return
+        start = last = time.perf_counter()
+        state = {"done": 0, "item_start": start}
+        lock, stop = threading.Lock(), threading.Event()
+
+        def heartbeat():
+            while not stop.wait(self.interval):
+                with lock:
+                    now = time.perf_counter()
+                    if now - state["last"] < 0.5 * self.interval:  # a line went out just now
+                        continue
+                    of = f"/{self.total} {self._units(self.total)}" if self.total is not None else \
+                        f" {self._units(state['done'])}"
+                    self._emit(f"{state['done']}{of} done, the next running for "
+                               f"{_seconds(now - state['item_start'])}, {_seconds(now - start)} elapsed")
+                    state["last"] = now
+
+        state["last"] = last
+        thread = threading.Thread(target=heartbeat, name=f"peri-cg progress {self.what}", daemon=True)
+        thread.start()
+        step = max(1, (self.total or 10) // 10)
+        try:
+            for item in self.items:
+                yield item
+                with lock:
+                    now = time.perf_counter()
+                    state["done"] += 1
+                    done = state["done"]
+                    state["item_start"] = now
+                    if done == self.total or now - state["last"] >= self.interval or done % step == 0:
+                        elapsed = now - start
+                        if self.total is not None:
+                            left = elapsed / done * (self.total - done)
+                            tail = f", about {_seconds(left)} left" if done < self.total else ""
+                            self._emit(f"{done}/{self.total} {self._units(self.total)} done, "
+                                       f"{_seconds(elapsed)} elapsed{tail}")
+                        else:
+                            self._emit(f"{done} {self._units(done)} done, {_seconds(elapsed)} elapsed")
+                        state["last"] = now
+        finally:
+            stop.set()
+            thread.join()
