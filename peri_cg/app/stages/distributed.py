@@ -22,6 +22,9 @@ def run_model(context: Context) -> None:
     from peri_cg.model import partition
 
     model, comm = context.model, context.comm
+    if comm.getSize() > model.body.n_nodes and context.scene.section("parallel").get("route", "auto") == "auto":
+        fall_back(context)
+        return
     if comm.getSize() > model.body.n_nodes:
         raise InputError(f"{comm.getSize()} ranks for a body of {model.body.n_nodes} nodes: on the distributed route "
                          f"every rank owns nodes; run on at most {model.body.n_nodes} ranks, or set [parallel] "
@@ -32,6 +35,23 @@ def run_model(context: Context) -> None:
     lower = local.nodes[local.bonds.pairs].min(axis=1)  # each bond counted by the rank owning its lower node
     context.n_bonds = int(comm.tompi4py().allreduce(int(np.count_nonzero((lower >= first) & (lower < stop)))))
     _, context.pieces = partition.components(local, model.body.n_nodes, comm)
+
+
+def fall_back(context: Context) -> None:
+    """route = "auto" on more ranks than nodes: the replicated route (every rank builds the whole
+    model, the solves spread over the ranks), with a note saying why; the model is rebuilt with its
+    bonds, which the distributed route leaves to the ranks."""
+    from peri_cg.app.scene import build
+
+    n_nodes, ranks = context.model.body.n_nodes, context.comm.getSize()
+    context.plan.route = "replicated"
+    context.plan.route_note = note = (
+        f"replicated route on {ranks} ranks (every rank assembles all of K^0): the body has {n_nodes} node(s), "
+        f"fewer than the ranks, and on the distributed route every rank owns nodes; route = 'auto' fell back "
+        f"(run on at most {n_nodes} ranks for the distributed route, or set [parallel] route = 'replicated')")
+    context.notes.append(note)
+    context.model = build(context.scene)
+    context.n_bonds = context.model.bonds.n_bonds
 
 
 def run_assemble(context: Context) -> None:
