@@ -59,11 +59,20 @@ def pins_rigid_motion(points: np.ndarray, dof: int, dim: int | None = None,
     centred = points - points.mean(axis=0)
     size = np.abs(centred).max()
     R = rigid_modes_matrix(centred / size if size > 0 else centred, dof)
+    scale = max(1.0, np.abs(R).max())
     if constrained is not None:
+        # Against the piece's own rigid motions: a single node has no rotation (nor do nodes on
+        # one line a rotation about it in 3D), so all its DOFs prescribed hold it.
+        whole = np.linalg.svd(R / scale, compute_uv=False)
+        own = int(np.count_nonzero(whole > 1e-8 * whole[0]))
         R = R[np.asarray(constrained).reshape(-1)]
+        if R.shape[0] == 0:
+            return False
+        s = np.linalg.svd(R / scale, compute_uv=False)
+        return len(s) >= own and s[own - 1] > 1e-8 * whole[0]
     if R.shape[0] == 0:
         return False
-    return spans_rigid_modes(np.linalg.svd(R / max(1.0, np.abs(R).max()), compute_uv=False), dim, dof)
+    return spans_rigid_modes(np.linalg.svd(R / scale, compute_uv=False), dim, dof)
 
 
 def spans_rigid_modes(singular_values: np.ndarray, dim: int, dof: int) -> bool:
@@ -89,6 +98,9 @@ def unpinned(labels: np.ndarray, nodes: np.ndarray, retained: np.ndarray, points
     retained_labels = labels[retained]
     for piece in np.unique(node_labels):
         held = retained[retained_labels == piece]
-        if not pins_rigid_motion(points[held], dof, points.shape[1]):
-            out.append((int(piece), nodes[node_labels == piece]))
+        members = nodes[node_labels == piece]
+        # Against the piece's own rigid motions: a retained single-node piece is held.
+        holds = np.repeat(np.isin(members, held)[:, None], dof, axis=1)
+        if not pins_rigid_motion(points[members], dof, points.shape[1], holds):
+            out.append((int(piece), members))
     return out

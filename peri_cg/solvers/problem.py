@@ -50,6 +50,9 @@ from peri_cg.solvers.systems import System, in_place_system, matrix_free_system,
 log = logging.getLogger(__name__)
 
 
+RIGID_FREE = {1: "a translation", 2: "a translation or the rotation", 3: "a translation or a rotation"}
+
+
 @dataclasses.dataclass(frozen=True)
 class Displacement:
     name: str
@@ -111,10 +114,19 @@ class Problem:
             members = np.flatnonzero(labels == piece)
             if not pieces.pins_rigid_motion(points[members], level.dof, points.shape[1], constrained[members]):
                 nodes = level.nodes[members]
+                held = constrained[members]
+                if held.any():  # held, but not enough: say what the conditions leave free
+                    at = np.count_nonzero(held.any(axis=1))
+                    how = (f"is held by displacement conditions at only {at} of its nodes ({np.count_nonzero(held)} "
+                           f"DOFs), which leave a rigid motion of it free ({RIGID_FREE.get(points.shape[1], '')})")
+                    where = "two nodes" if points.shape[1] == 2 else "three nodes not on one line"
+                    fix = (f"prescribe every component at {where} or more of it" if level.dof > 1
+                           else "prescribe the field at a node of it")
+                else:
+                    how, fix = "is not held by any displacement condition", "prescribe a displacement on it"
                 raise InputError(f"level {level.index}: piece {piece} of the body ({len(nodes)} nodes: "
-                                 f"{nodes[:12].tolist()}{' ...' if len(nodes) > 12 else ''}) is not held by any "
-                                 f"displacement condition, so the constrained problem is singular; prescribe a "
-                                 f"displacement on it or remove it from the body")
+                                 f"{nodes[:12].tolist()}{' ...' if len(nodes) > 12 else ''}) {how}, so the "
+                                 f"constrained problem is singular; {fix} or remove it from the body")
 
     def nodes_to_keep(self) -> np.ndarray:
         return np.unique(np.concatenate([np.atleast_1d(c.nodes) for c in self.conditions]))
