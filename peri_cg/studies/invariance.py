@@ -36,9 +36,16 @@ class LevelResult:
     rel_end_force_diff: float = float("nan")
 
 
+def ratio(difference: float, scale: float) -> float:
+    """difference / scale, with 0 / 0 = 0 (a zero solution equals a zero solution) and x / 0 = inf."""
+    if scale == 0.0:
+        return 0.0 if difference == 0.0 else float("inf")
+    return float(difference / scale)
+
+
 def relative_difference(a: np.ndarray, b: np.ndarray, scale: float) -> float:
-    """max |a - b| / scale."""
-    return float(np.abs(a - b).max() / scale)
+    """max |a - b| / scale (`ratio`: 0 when both are zero)."""
+    return ratio(float(np.abs(a - b).max()) if np.size(a) else 0.0, scale)
 
 
 def displacement_difference(u: np.ndarray, nodes: np.ndarray, u0: np.ndarray) -> float:
@@ -47,10 +54,25 @@ def displacement_difference(u: np.ndarray, nodes: np.ndarray, u0: np.ndarray) ->
     return relative_difference(u, u0[nodes], np.abs(u0).max())
 
 
-def force_difference(forces: dict, forces0: dict, reference_force: str) -> float:
-    """max over conditions ||F^m - F^0|| / ||F^0 of `reference_force`|| (dicts name -> force)."""
+def force_difference(forces: dict, forces0: dict, reference_force: str, scale: float | None = None) -> float:
+    """max over conditions ||F^m - F^0|| / ||F^0 of `reference_force`|| (dicts name -> force), or
+    over `scale` when given (the forces a zero-work load leaves are round-off: see `force_scale`)."""
     worst = max(np.linalg.norm(forces[name] - forces0[name]) for name in forces0)
-    return float(worst / np.linalg.norm(forces0[reference_force]))
+    return ratio(float(worst), float(np.linalg.norm(forces0[reference_force]) if scale is None else scale))
+
+
+# A reference force below this share of `force_scale`'s gross force is round-off, not a reaction.
+ROUNDOFF_FORCE = 1e-10
+
+
+def force_scale(level0, solution0, problem: Problem, reference_force: str) -> tuple[float, float]:
+    """(the norm of the reference condition's force at level 0, the gross force ||K^0||_inf max|u^0|
+    times its node count): a force far below the gross one (ROUNDOFF_FORCE) is the round-off of
+    terms that cancel, as under a rigid motion or a zero load, and differences are measured
+    against the gross force instead."""
+    nodes = next(np.atleast_1d(c.nodes) for c in problem.conditions if c.name == reference_force)
+    gross = level0.operator.norm_inf() * float(np.abs(solution0.u).max()) * len(nodes)
+    return float(np.linalg.norm(solution0.forces[reference_force])), float(gross)
 
 
 def invariance_error(result: LevelResult) -> float:
@@ -58,8 +80,10 @@ def invariance_error(result: LevelResult) -> float:
     return max(result.max_rel_displacement_diff, result.rel_end_force_diff)
 
 
-def compare(solutions: list[Solution], hierarchy: Hierarchy, reference_force: str) -> list[LevelResult]:
-    """Per-level records; differences are taken against the level-0 solution (solutions[0])."""
+def compare(solutions: list[Solution], hierarchy: Hierarchy, reference_force: str,
+            force_scale: float | None = None) -> list[LevelResult]:
+    """Per-level records; differences are taken against the level-0 solution (solutions[0]), the
+    forces' relative to `force_scale` when given (default: the reference condition's force)."""
     first = solutions[0]
     out = []
     for s in solutions:
@@ -67,7 +91,7 @@ def compare(solutions: list[Solution], hierarchy: Hierarchy, reference_force: st
         out.append(LevelResult(s.level, lev.n_nodes, lev.n_dofs, lev.nonzeros, lev.seconds, s.seconds,
                                {k: v.tolist() for k, v in s.forces.items()},
                                displacement_difference(s.u, lev.nodes, first.u),
-                               force_difference(s.forces, first.forces, reference_force)))
+                               force_difference(s.forces, first.forces, reference_force, force_scale)))
     return out
 
 

@@ -16,9 +16,19 @@ def run_solve(context: Context, m: int) -> None:
                              f"cause: moduli, loads or coordinates so large or small that K^{m} or its solve "
                              f"overflows; rescale the units (e.g. GPa and mm) so they are nearer 1")
     context.solutions[m] = s
+    if not np.any(s.u) and zero_load(context.model.problem, context.hierarchy[m]):
+        note = ("zero load: every force and prescribed displacement of the scene is zero, so the solution is exactly "
+                "zero on every level solved (u = 0, end forces 0); give a load or a non-zero displacement")
+        if note not in context.notes:
+            context.notes.append(note)
     context.found[m].update(solve_seconds=s.seconds, factor_seconds=s.factor_seconds, load_seconds=s.load_seconds,
                             factor_entries=s.factor_entries, end_forces={k: v.tolist() for k, v in s.forces.items()},
                             max_abs_displacement=float(np.abs(s.u).max()))
+
+
+def zero_load(problem, level) -> bool:
+    """Are the load vector and every prescribed value of the problem exactly zero on this level?"""
+    return not np.any(problem.load(level)) and not np.any(problem.constraints(level)[1])
 
 
 def reference_condition(solutions: dict) -> str:
@@ -31,8 +41,17 @@ def run_invariance(context: Context) -> None:
     from peri_cg.studies.invariance import compare
 
     plan, solutions = context.plan, context.solutions
+    from peri_cg.studies.invariance import ROUNDOFF_FORCE, force_scale
+
     pulled = reference_condition(solutions)
-    for r in compare([solutions[m] for m in plan.solve_levels], context.hierarchy, pulled):
+    reference, gross = force_scale(context.hierarchy[0], solutions[0], context.model.problem, pulled)
+    scale = None
+    if reference <= ROUNDOFF_FORCE * gross and gross > 0:
+        scale = gross
+        context.notes.append(f"the end forces are round-off ({reference:.1e} for '{pulled}', against the gross force "
+                             f"{gross:.1e} of ||K^0|| max|u|): the loads do no work on the body (a rigid motion); the "
+                             f"levels' force differences are measured against that gross force")
+    for r in compare([solutions[m] for m in plan.solve_levels], context.hierarchy, pulled, scale):
         context.found[r.level].update(max_rel_displacement_diff=r.max_rel_displacement_diff,
                                       rel_end_force_diff=r.rel_end_force_diff)
         worst = max(r.max_rel_displacement_diff, r.rel_end_force_diff)
