@@ -416,8 +416,7 @@ def build(scene: Scene, bonds: bool = True) -> Model:
     try:
         problem = Problem(conditions, body.volumes, dof, body.points)
     except InputError as error:
-        text = str(error) if physics == "solid" else str(error).replace("displacement condition", "temperature condition")
-        raise scene.error("boundary", text) from None
+        raise scene.error("boundary", str(error)) from None
     mixing = scene.section("bonds").get("mixing", "harmonic")
     return Model(scene, body, bonds, materials, tags, mixing, regions, problem, cracks, dof, delta, correction,
                  physics, tuple(deprecated))
