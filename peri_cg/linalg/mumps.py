@@ -71,10 +71,13 @@ def mumps_factor(pc, prefix: str):
 
 
 def check_mumps(F, what: str, prefix: str, singular=None):
-    """Raise if MUMPS failed (PCSetUp does not: it only marks the factor) or found null pivots."""
+    """Raise if MUMPS failed (PCSetUp does not: it only marks the factor) or found null pivots. The
+    SolverError carries INFOG(1) as `infog` (a caller may retry a workspace error)."""
     if F.getMumpsInfog(1) < 0:
-        raise SolverError(f"MUMPS factorization of {what} failed: INFOG(1) = {F.getMumpsInfog(1)}, INFOG(2) = "
-                           f"{F.getMumpsInfog(2)} (-9/-13: memory; try -{prefix}mat_mumps_icntl_14 100)")
+        error = SolverError(f"MUMPS factorization of {what} failed: INFOG(1) = {F.getMumpsInfog(1)}, INFOG(2) = "
+                            f"{F.getMumpsInfog(2)} (-9/-13: memory; try -{prefix}mat_mumps_icntl_14 100)")
+        error.infog = F.getMumpsInfog(1)
+        raise error
     null_pivots = F.getMumpsInfog(28)
     if null_pivots > 0:
         detail = f"MUMPS found {null_pivots} null pivot(s)"
@@ -117,10 +120,56 @@ def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor
 
     if factor not in ("cholesky", "lu"):
         raise ValueError(f"mumps_schur: factor must be 'cholesky' or 'lu', got {factor!r}")
-    lib = _libpetsc()
     K = sp.csr_matrix(K)
     K.sort_indices()
     keep = np.asarray(keep, dtype=PETSc.IntType)
+    n, m = K.shape[0], len(keep)
+    if n - m <= DENSE_EXCLUDED:
+        return _small_schur(K, keep)
+    for workspace in WORKSPACE_RETRIES:
+        try:
+            return _mumps_schur(K, keep, prefix, factor, workspace)
+        except SolverError as error:
+            if getattr(error, "infog", None) not in WORKSPACE_ERRORS or workspace == WORKSPACE_RETRIES[-1]:
+                raise
+            log.info("MUMPS Schur complement: workspace too small (INFOG(1) = %d); factoring again with "
+                     "ICNTL(14) = %d", error.infog, WORKSPACE_RETRIES[WORKSPACE_RETRIES.index(workspace) + 1])
+
+
+# An excluded block of at most this many DOFs (a level that keeps nearly every node) is condensed
+# densely: MUMPS's Schur step failed on a 2-DOF K_ff (248 kept) with INFOG(1) = -8, too little
+# workspace by its own estimate, and the dense K_cc is the result anyway. Larger blocks retry MUMPS
+# with more workspace (ICNTL(14), in percent; 100 factored that 2-DOF case).
+DENSE_EXCLUDED = 64
+WORKSPACE_ERRORS = (-8, -9, -11, -14, -15, -17, -20)
+WORKSPACE_RETRIES = (None, 100, 400)
+
+
+def _small_schur(K: sp.csr_matrix, keep: np.ndarray) -> np.ndarray:
+    """K_cc - K_cf K_ff^-1 K_fc with a LAPACK Cholesky of the small K_ff (null pivots refused)."""
+    import scipy.linalg as la
+
+    from peri_cg.linalg.dense import cholesky
+
+    free = np.setdiff1d(np.arange(K.shape[0]), keep)
+    K_cc = K[keep][:, keep].toarray()
+    S = 0.5 * (K_cc + K_cc.T)
+    last_stats.clear()
+    last_stats.update(seconds=0.0, factor=0.0, copy=0.0, flops=0.0, entries=0, factor_type="dense", n=K.shape[0],
+                      schur=len(keep))
+    if len(free) == 0:
+        return S
+    K_ff, K_fc = K[free][:, free].toarray(), K[free][:, keep].toarray()
+    L, lower = cholesky(K_ff, f"K_ff ({len(free)} excluded DOFs)")
+    X = la.solve_triangular(L, K_fc, lower=lower, check_finite=False)
+    return S - X.T @ X
+
+
+def _mumps_schur(K: sp.csr_matrix, keep: np.ndarray, prefix: str, factor: str, workspace: int | None) -> np.ndarray:
+    """mumps_schur's MUMPS factorization, with ICNTL(14) = `workspace` when given."""
+    from petsc4py import PETSc
+
+    lib = _libpetsc()
     n, m = K.shape[0], len(keep)
     t0 = time.perf_counter()
     A = PETSc.Mat().createAIJ(K.shape, csr=(K.indptr.astype(PETSc.IntType), K.indices.astype(PETSc.IntType),
@@ -132,6 +181,8 @@ def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor
     pc.setType(factor)
     pc.setFactorSolverType("mumps")
     F = mumps_factor(pc, prefix)
+    if workspace is not None:
+        F.setMumpsIcntl(14, workspace)
     index_set = PETSc.IS().createGeneral(keep, comm=PETSc.COMM_SELF)
     try:
         _check(lib.MatFactorSetSchurIS(ctypes.c_void_p(F.handle), ctypes.c_void_p(index_set.handle)),
@@ -141,8 +192,10 @@ def mumps_schur(K: sp.spmatrix, keep: np.ndarray, prefix: str = "schur_", factor
         try:
             pc.setUp()
         except PETSc.Error as error:
-            raise SolverError(f"MUMPS factorization for the Schur complement failed: INFOG(1) = "
-                               f"{F.getMumpsInfog(1)}, INFOG(2) = {F.getMumpsInfog(2)}") from error
+            failure = SolverError(f"MUMPS factorization for the Schur complement failed: INFOG(1) = "
+                                  f"{F.getMumpsInfog(1)}, INFOG(2) = {F.getMumpsInfog(2)}")
+            failure.infog = F.getMumpsInfog(1)
+            raise failure from error
         t2 = time.perf_counter()
         check_mumps(F, f"K_ff ({n - m} excluded DOFs)", prefix)
         layout = F.getMumpsIcntl(19)

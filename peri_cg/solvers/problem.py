@@ -43,7 +43,7 @@ import numpy as np
 from peri_cg.coarsening.hierarchy import Level
 from peri_cg.errors import InputError, SingularSystem, SolverError
 from peri_cg.linalg import petsc as pp
-from peri_cg.linalg.mumps import check_mumps, mumps_factor
+from peri_cg.linalg.mumps import WORKSPACE_ERRORS, WORKSPACE_RETRIES, check_mumps, mumps_factor
 from peri_cg.model import pieces
 from peri_cg.solvers.systems import System, in_place_system, matrix_free_system, reduced_system, singular
 
@@ -348,9 +348,8 @@ def factor_entries(factor, A) -> int:
 
 # MUMPS's estimate of its workspace can fall short when pivots are delayed (null-pivot detection,
 # several processes: INFOG(1) = -9 on 3 oversubscribed ranks for heat_crack_2d's level 0, measured);
-# the factorization is then repeated with ICNTL(14), MUMPS's extra workspace in percent (default 20).
-WORKSPACE_ERRORS = (-8, -9, -11, -14, -15, -17, -20)
-WORKSPACE_RETRIES = (None, 100, 400)
+# the factorization is then repeated with ICNTL(14), MUMPS's extra workspace in percent (default 20):
+# linalg/mumps.py's WORKSPACE_ERRORS and WORKSPACE_RETRIES, which its Schur complements use too.
 
 
 def solve(level: Level, problem: Problem, comm, prefix: str = "solve_", refinement_steps: int = 1,
