@@ -47,11 +47,11 @@ def collect(context) -> dict:
 
 
 def words(physics: str) -> dict:
-    """The words of a physics ("solid", "diffusion"): app/build.py WORDS. report.json keeps its keys
+    """The words of a physics ("solid", "diffusion"): app/words.py WORDS. report.json keeps its keys
     for every physics (`end_forces` holds a diffusion scene's heat rates, `max_abs_displacement` its
     largest |T|); its `model.physics`, `model.field` and `model.end_forces` say what they measure,
     and report.md speaks the physics' words."""
-    from peri_cg.app.build import WORDS
+    from peri_cg.app.words import WORDS
 
     return WORDS.get(physics, WORDS["solid"])
 

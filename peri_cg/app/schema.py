@@ -58,7 +58,7 @@ SCHEMA: dict[str, Any] = {
               False),
     "region": ([dict(name=(str, True, None), **REGION)], False),
     # A solid's keys (displacement, force, force_density) and a diffusion scene's (temperature,
-    # heat_rate, heat_source); app/build.py `boundary_conditions` takes those of the scene's law.
+    # heat_rate, heat_source); app/words.py `boundary_conditions` takes those of the scene's law.
     "boundary": ([{"region": (str, True, None), "displacement": (list, False, None), "force": (list, False, None),
                    "force_density": (list, False, None), "temperature": (list, False, None),
                    "heat_rate": (list, False, None), "heat_source": (list, False, None),

@@ -32,8 +32,8 @@ def slice_of(model, through=None) -> dict:
 def component_name(model, a: int) -> tuple[str, str]:
     """(name, unit) of the solved field's component a: u_x, u_y, u_z in m (the shipped scenes' SI
     length), or the temperature (diffusion) with no unit: a scene does not say whether its
-    temperatures are kelvin or degrees, so none is printed (app/build.py WORDS)."""
-    from peri_cg.app.build import WORDS
+    temperatures are kelvin or degrees, so none is printed (app/words.py WORDS)."""
+    from peri_cg.app.words import WORDS
 
     words = WORDS[getattr(model, "physics", "solid")]
     if words["field"] != "displacement":
@@ -67,8 +67,8 @@ def run_micromodulus_figure(context: Context) -> None:
 
 def run_displacement_figure(context: Context) -> None:
     """u_component^m (or the temperature) for the solved levels, one colour scale for all:
-    displacement.png, or temperature.png for a diffusion scene (app/build.py WORDS)."""
-    from peri_cg.app.build import WORDS
+    displacement.png, or temperature.png for a diffusion scene (app/words.py WORDS)."""
+    from peri_cg.app.words import WORDS
     from peri_cg.app.plot import level_panels
 
     model, solutions = context.model, context.solutions

@@ -8,8 +8,8 @@ from peri_cg.app.stages.base import Context, Stage
 
 def field(model, u: np.ndarray) -> tuple[str, np.ndarray]:
     """The VTU point data of a solution: "displacement" (n, dim) for a solid, padded to 3 components
-    by write_vtu; "temperature" (n,), a scalar, for a diffusion scene (app/build.py WORDS)."""
-    from peri_cg.app.build import WORDS
+    by write_vtu; "temperature" (n,), a scalar, for a diffusion scene (app/words.py WORDS)."""
+    from peri_cg.app.words import WORDS
 
     name = WORDS[getattr(model, "physics", "solid")]["field"]
     return name, (u if name == "displacement" else np.asarray(u).reshape(len(u), -1)[:, 0])
