@@ -367,11 +367,20 @@ def test_an_approximate_level_is_judged_by_its_error_estimate_not_called_round_o
         row = levels(report)[m]
         assert 1e-10 < row["rel_end_force_diff"] <= row["end_force_error_estimate"] < 1.0, row
     assert any("approximation" in note and "not round-off" in note for note in report["notes"]), report["notes"]
+    inv = report["invariance"]  # the summary judges each level by what its method promises
+    assert inv["passed"] and inv["approximate_levels"] == inv["within_estimate"] == [1, 2], inv
+    assert inv["max_rel_end_force_diff"] > inv["tolerance"]
+    line = next(x for x in (tmp_path / "honest" / "report.md").read_text().splitlines() if x.startswith("Invariance"))
+    assert "(pass: exact levels at tolerance 1e-10, approximate level(s) 1, 2" in line and "not round-off" in line
 
     monkeypatch.setattr(Localized, "work_error_bound", lambda self, hierarchy, m, u: 1e-14)
     report = run_inprocess(data, tmp_path / "forged")
     failed = [w for w in report["warnings"] if "bound failed" in w]
     assert len(failed) == 2 and not any("round-off" in w for w in report["warnings"]), report["warnings"]
+    inv = report["invariance"]
+    assert not inv["passed"] and inv["within_estimate"] == [], inv
+    line = next(x for x in (tmp_path / "forged" / "report.md").read_text().splitlines() if x.startswith("Invariance"))
+    assert line.endswith("; outside it: level(s) 1, 2)"), line
 
 
 def test_a_level_denser_than_level_0_is_said_not_to_pay(tmp_path):

@@ -140,12 +140,23 @@ def denser_notes(levels: list[dict]) -> list[str]:
 
 
 def invariance_summary(levels: list[dict], plan) -> dict | None:
+    """The largest differences to level 0, and whether every level is within what its method
+    promises: an exact level (error bound 0) the invariance tolerance (round-off), an approximate
+    level its own end-force error estimate (app/stages/solve.py `judge_difference`), not the
+    round-off tolerance. An approximate level without a finite estimate cannot pass."""
     if not plan.invariance:
         return None
     du = max((r.get("max_rel_displacement_diff", 0.0) for r in levels), default=0.0)
     df = max((r.get("rel_end_force_diff", 0.0) for r in levels), default=0.0)
+    approximate = [r for r in levels if r["level"] and (r.get("error_bound") or 0.0) > 0.0]
+    exact = [r for r in levels if r not in approximate]
+    exact_ok = all(max(r.get("max_rel_displacement_diff", 0.0), r.get("rel_end_force_diff", 0.0)) <= plan.tolerance
+                   for r in exact)
+    within = [r["level"] for r in approximate
+              if r.get("rel_end_force_diff", 0.0) <= r.get("end_force_error_estimate", float("nan"))]
     return {"max_rel_displacement_diff": du, "max_rel_end_force_diff": df, "tolerance": plan.tolerance,
-            "passed": bool(max(du, df) <= plan.tolerance)}
+            "approximate_levels": [r["level"] for r in approximate], "within_estimate": within,
+            "passed": bool(exact_ok and len(within) == len(approximate))}
 
 
 # --- report.md ---------------------------------------------------------------------------------
@@ -238,9 +249,16 @@ def invariance(report: dict) -> list[str]:
     w = _words(report)
     field, end = (("max_rel_displacement_diff", "max_rel_end_force_diff") if w["end"] == "force" else
                   (f"max rel {w['field']} diff", f"max rel {w['ends'][:-1]} diff"))
+    approximate = inv.get("approximate_levels", [])
+    verdict = f"{'pass' if inv['passed'] else 'FAIL'} at tolerance {inv['tolerance']:.0e}"
+    if approximate:
+        outside = [m for m in approximate if m not in inv.get("within_estimate", [])]
+        verdict = (f"{'pass' if inv['passed'] else 'FAIL'}: exact levels at tolerance {inv['tolerance']:.0e}, "
+                   f"approximate level(s) {', '.join(map(str, approximate))} against their own estimated end "
+                   f"{w['end']} error (an approximation, not round-off)"
+                   + (f"; outside it: level(s) {', '.join(map(str, outside))}" if outside else ""))
     return ["", f"Invariance: {field} = {inv['max_rel_displacement_diff']:.3e}, "
-                f"{end} = {inv['max_rel_end_force_diff']:.3e} "
-                f"({'pass' if inv['passed'] else 'FAIL'} at tolerance {inv['tolerance']:.0e})"]
+                f"{end} = {inv['max_rel_end_force_diff']:.3e} ({verdict})"]
 
 
 def refinement(report: dict) -> list[str]:
