@@ -75,9 +75,17 @@ class Exact(Coarsener):
 
     def estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
         """A dense n_m x n_m level; MUMPS's Schur step costs about n0^1.5 (2D) or n0^2 (3D) for the
-        factorization plus n_m^2 per separator front (docs/performance.md: N^2.3 measured in 2D)."""
+        factorization plus n_m^2 per separator front: 8 n_m^2 sqrt(n0) in 2D, 30 in 3D (the
+        composite bar's 3 levels in 1.8 s, block_3d's 2 in 1.7 s; docs/performance.md)."""
         factor = n0 ** (1.5 if dim <= 2 else 2.0) * 50.0
-        return {"bytes": 8 * n_m**2 * 2 + 20 * nonzeros0, "flops": factor + 2.0 * n_m**2 * n0 ** 0.5 * 10}
+        front = 8.0 if dim <= 2 else 30.0
+        return {"bytes": 8 * n_m**2 * 2 + 20 * nonzeros0, "flops": factor + front * n_m**2 * n0 ** 0.5}
+
+    def solve_estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
+        """The dense factor of the level (LAPACK Cholesky, n_m^3 / 8 at the rate: 2.5e10 flop/s on two
+        cores) and the copy into a PETSc dense matrix (300 n_m^2): the composite bar's level 1 (3562
+        DOFs) in 1.0 s."""
+        return {"bytes": 8.0 * n_m * n_m, "flops": n_m**3 / 8.0 + 300.0 * n_m * n_m}
 
     def transfer(self, hierarchy, fine: int, coarse: int) -> ExactTransfer:
         key = (fine, coarse)

@@ -108,15 +108,21 @@ class Probing(Localized):
         self._factor = (None, None)
 
     def estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
-        """One factorization of K_ff (about level 0's), d (2 radius + 2)^d solves, and P's rows
-        (the coarse nodes within `radius` cells of a node)."""
-        radius = self.radius or 6
-        solves = dim * (2 * radius + 2) ** dim
-        row = min(n_m, int(np.pi ** (dim / 2) * radius**dim) * dim + dim)
-        fill = 8.0 if dim <= 2 else 40.0
-        return {"bytes": 12 * (n0 * row + n_m * min(n_m, (2 * radius + 3) ** dim * dim)) + 12 * nonzeros0 * fill,
-                "flops": 2500.0 * n0 ** 1.5 + solves * 4.0 * nonzeros0 * fill}
+        """One factorization of K_ff (about level 0's: 2500 n0^1.5 flops in 2D, 150 n0^2 in 3D, fill 8 or
+        40), one solve per probe colour, d (2 radius + 2)^d of them but no more than the level's DOFs (1.5x
+        for a tolerance's search), and P's rows (the coarse DOFs within `radius` cells of a node, at most
+        the level's); a level `dense_anyway` builds exact: the exact method's estimate."""
+        from peri_cg.coarsening.exact import Exact
 
+        radius = self.dense_estimate(n0, n_m, dim)
+        if radius < 0:
+            return Exact().estimate(n0, nonzeros0, n_m, dim)
+        solves = min(float(n_m), dim * (2.0 * radius + 2) ** dim) * (1.0 if self.radius is not None else 1.5)
+        row = min(n_m, np.pi ** (dim / 2) * float(radius) ** dim * dim + dim)
+        fill = 8.0 if dim <= 2 else 40.0
+        factor = 2500.0 * n0**1.5 if dim <= 2 else 150.0 * n0**2
+        return {"bytes": 12 * (2 * n0 * row + self.nonzeros_estimate(n0, nonzeros0, n_m, dim)) + 12 * nonzeros0 * fill,
+                "flops": factor + solves * 4.0 * nonzeros0 * fill}
 
 def colours(points: np.ndarray, cell: float, spacing: int, separation: float) -> np.ndarray:
     """A colour per point such that two points of one colour lie more than `separation` apart:

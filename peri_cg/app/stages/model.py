@@ -66,7 +66,9 @@ def level_sizes(scene, plan, model: Model, labels: np.ndarray | None = None) -> 
     with remapped(scene, SELECTION_ERRORS):
         selected = level_nodes(model.body, plan.levels, keep_nodes(scene, plan, model), labels, model.dof,
                                plan.coarsening.floating)
-    return [len(nodes) for nodes, _ in selected]
+    from peri_cg.app.stages.dynamics import check_counts  # [dynamics] counts against each level's floating block
+
+    return check_counts(scene, plan, model, [len(nodes) for nodes, _ in selected])
 
 
 def nodal_masses(model: Model) -> np.ndarray:
@@ -148,7 +150,13 @@ def guard_resources(context: Context) -> None:
     from peri_cg.app import resources
 
     sizes = level_sizes(context.scene, context.plan, context.model, context.pieces)
-    rows = context.estimates = resources.estimates(context.plan, context.model, sizes, context.method, context.n_bonds)
+    if context.plan.dynamics is not None and context.K0 is None:  # its critical step sets the steps; kept for assemble
+        from peri_cg.model.assembly import stiffness
+
+        model = context.model
+        context.K0 = stiffness(model.body, model.bonds, model.materials, model.mixing)
+    rows = context.estimates = resources.estimates(context.plan, context.model, sizes, context.method, context.n_bonds,
+                                                   K0=context.K0)
     if context.rank0:
         log.info("estimated memory and time per stage:\n%s", "\n".join(resources.format_estimates(rows)))
     resources.guard(rows)
