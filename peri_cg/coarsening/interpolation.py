@@ -24,6 +24,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from peri_cg.errors import InputError
+
 
 CONDITION_LIMIT = 1e8
 TIE = 1e-7  # distances to coarse nodes closer than TIE h are ties (the callers' h: the body's spacing)
@@ -57,8 +59,10 @@ def linear_weights_near(coarse: np.ndarray, fine: np.ndarray, tie: float | None 
         rows.append((todo[ok], index[ok], W[ok]))
         todo = todo[~ok]
         if len(todo) and n == len(coarse):
-            raise ValueError(f"{len(todo)} fine nodes cannot be interpolated linearly: the coarse nodes lie in a "
-                             f"lower-dimensional set")
+            raise InputError(f"{len(todo)} fine nodes cannot be interpolated linearly from the level's nodes: these "
+                             f"lie in a lower-dimensional set (on a line in 2D, a plane in 3D), as for a body one "
+                             f"node thick; give the body two or more nodes across, or use method = 'exact'",
+                             field="coarsening.method")
         n *= 2  # the nearest coarse nodes do not span the space (e.g. all on a kept boundary line): take more
     out = sp.csr_matrix((np.concatenate([w.ravel() for _, _, w in rows]),
                          (np.concatenate([np.repeat(r, i.shape[1]) for r, i, _ in rows]),

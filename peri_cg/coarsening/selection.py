@@ -123,6 +123,50 @@ class Selection:
                                  self.tie(m))
 
 
+def spanned(points: np.ndarray, h: float) -> tuple[int, np.ndarray]:
+    """(how many dimensions the points span, the unit normals of their affine hull as rows): a
+    direction counts if their RMS spread along it exceeds SPREAD h."""
+    centred = points - points.mean(axis=0)
+    variance, directions = np.linalg.eigh(centred.T @ centred / max(len(points), 1))
+    flat = np.sqrt(np.maximum(variance, 0.0)) <= SPREAD * h
+    return int(np.count_nonzero(~flat)), directions[:, flat].T
+
+
+SPREAD = 1e-6
+
+
+def spanning(body: Body, below: np.ndarray, nodes: np.ndarray, m: int) -> np.ndarray:
+    """Level m's nodes (sorted level-0 indices), with nodes of level m-1 added while they span
+    fewer dimensions than level m-1's: a body two rows high keeps one row on the lattice (every
+    2^m-th index), and linear interpolation from one row to the other is undefined. The level m-1
+    nodes farthest from the hull of level m's nodes are added by the same rule (lattice or cell,
+    `retained_among`) counted from their own lowest corner: the far row's every 2^m-th node. Every
+    rank decides it alike from the whole body's points (the distributed selection too)."""
+    target, _ = spanned(body.points[below], body.h)
+    for _ in range(body.dim):
+        dims, normals = spanned(body.points[nodes], body.h)
+        if dims >= target or len(nodes) == 0:
+            break
+        centre = body.points[nodes].mean(axis=0)
+        offset = (body.points[below] - centre) @ normals.T
+        distance = np.linalg.norm(offset, axis=1)
+        far = (distance >= distance.max() - SPREAD * body.h) & ~np.isin(below, nodes)
+        if not far.any():
+            break
+        # One far line or plane at a time (the one of the lowest node): a 2 x 2 bar's two rows
+        # beside the diagonal plane are at equal distance, and neither is on the other's lattice.
+        key = np.rint(offset / (1e-3 * body.h)).astype(np.int64)
+        first = np.flatnonzero(far)[0]
+        far = below[far & np.all(key == key[first], axis=1)]
+        points = body.points[far]
+        lattice = on_lattice(points, points.min(axis=0), body.h)
+        chosen = far[retained_among(points, far, m, body.h, points.min(axis=0), lattice)]
+        log.info("level %d: its nodes span %d of %d dimensions; keeping %d of the farthest nodes too", m, dims,
+                 target, len(chosen))
+        nodes = np.union1d(nodes, chosen)
+    return nodes
+
+
 FLOATING = ("keep", "refuse")
 DEFAULT_FLOATING = "keep"
 
@@ -151,7 +195,7 @@ def level_nodes(body: Body, levels: int, keep: Sequence[int] | np.ndarray = (), 
     out = [(np.arange(body.n_nodes), body.volumes.copy())]
     for m in range(1, levels + 1):
         below_nodes, below_volumes = out[-1]
-        nodes = selection.retained(below_nodes, m, keep)
+        nodes = spanning(body, below_nodes, selection.retained(below_nodes, m, keep), m)
         if labels is not None:
             for piece, members in selection.unpinned(labels, below_nodes, nodes, dof):
                 if floating == "refuse":

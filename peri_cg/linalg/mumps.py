@@ -160,7 +160,7 @@ def _small_schur(K: sp.csr_matrix, keep: np.ndarray) -> np.ndarray:
     if len(free) == 0:
         return S
     K_ff, K_fc = K[free][:, free].toarray(), K[free][:, keep].toarray()
-    L, lower = cholesky(K_ff, f"K_ff ({len(free)} excluded DOFs)")
+    L, lower = cholesky(K_ff, "K_ff of the excluded DOFs")
     X = la.solve_triangular(L, K_fc, lower=lower, check_finite=False)
     return S - X.T @ X
 
