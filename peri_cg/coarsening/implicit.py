@@ -27,6 +27,9 @@ class Implicit(Coarsener):
     SCHEMA = {"tolerance": ((int, float), False, None), "radius": (int, False, None)}
     EXAMPLES = [{"tolerance": 1e-11, "radius": 2}]
     needs_parts = True
+    # What its error_bound is, for a report that finds a difference above it (app/stages/solve.py).
+    ESTIMATE = ("cond(K_ff) x tolerance, the error of one product (not a certificate), which the coarse solve can "
+                "amplify by the coarse problem's condition number")
 
     def __init__(self, tolerance: float = 1e-10, radius: int = 2):
         super().__init__(tolerance=tolerance, radius=radius)

@@ -84,6 +84,11 @@ def judge_difference(context: Context, r, worst: float) -> None:
     if not np.isfinite(estimate):
         context.notes.append(f"level {r.level}: an approximation ({context.hierarchy.method.describe()}) without an "
                              f"error estimate; it differs from level 0 by {worst:.2e}")
+    elif r.rel_end_force_diff > estimate and getattr(context.hierarchy.method, "ESTIMATE", None):
+        method = context.hierarchy.method
+        context.warn(f"level {r.level}: its end force differs from level 0 by {r.rel_end_force_diff:.2e}, above the "
+                     f"estimate {estimate:.2e} of {method.describe()} ({method.ESTIMATE}): the approximation of the "
+                     f"{method.name} method, not round-off; a smaller coarsening.tolerance reduces it")
     elif r.rel_end_force_diff > estimate:
         context.warn(f"level {r.level}: its end force differs from level 0 by {r.rel_end_force_diff:.2e}, above the "
                      f"estimated approximation error {estimate:.2e} of its method "
