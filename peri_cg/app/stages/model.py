@@ -66,9 +66,7 @@ def level_sizes(scene, plan, model: Model, labels: np.ndarray | None = None) -> 
     with remapped(scene, SELECTION_ERRORS):
         selected = level_nodes(model.body, plan.levels, keep_nodes(scene, plan, model), labels, model.dof,
                                plan.coarsening.floating)
-    from peri_cg.app.stages.dynamics import check_counts  # [dynamics] counts against each level's floating block
-
-    return check_counts(scene, plan, model, [len(nodes) for nodes, _ in selected])
+    return [len(nodes) for nodes, _ in selected]
 
 
 def nodal_masses(model: Model) -> np.ndarray:
