@@ -77,3 +77,30 @@ def test_progress_is_quiet_off_a_terminal(monkeypatch):
     monkeypatch.setattr(sys, "stderr", io.StringIO())
     bar = progress(range(3), "levels")
     assert list(bar) == [0, 1, 2] and bar.disable and sys.stderr.getvalue() == ""
+
+
+def test_legends_never_cover_the_body_or_a_curve():
+    """The grey gaps' legend of a 2D panel and the 1D plot's legend are drawn outside the axes
+    (the issue: the micromodulus figure's legend covered the body)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from peri_cg.app.level_plots import _lines, _panels
+
+    x, y = np.meshgrid(np.linspace(0, 2, 21), np.linspace(0, 1, 11))
+    body = np.column_stack([x.ravel(), y.ravel()])
+    values = np.where(body[:, 0] > 1.8, np.nan, body[:, 0])  # gaps in the upper right corner, too
+    line = [body[:, :1], body[::2, :1]]
+    figures = [_panels(plt, [body, body[::2]], [values, values[::2]], ["level 0", "level 1"], "C", body, 0.1,
+                       None, None, "no bond", True, ["x", "y"], "m"),
+               _lines(plt, line, [line[0][:, 0], line[1][:, 0]], ["level 0", "level 1"], "u", None, None, "gap", "m")]
+    for fig in figures:
+        fig.canvas.draw()
+        legends = [(ax, ax.get_legend()) for ax in fig.axes if ax.get_legend() is not None]
+        assert legends
+        for ax, legend in legends:
+            assert not legend.get_window_extent().overlaps(ax.get_window_extent()), ax.get_title()
+        plt.close(fig)

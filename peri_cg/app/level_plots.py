@@ -13,7 +13,8 @@ nodes) for each level m:
 * 3D: the same panels on a slice (`slice_axis`, `slice_at`): the nodes within half a level spacing
   of the plane, projected onto it; the crack's trace on the plane in red.
 
-Axes carry the coordinate names and `length_unit`.
+Axes carry the coordinate names and `length_unit`. Legends sit outside the plotted area (below a
+2D panel, right of the 1D plot), so they never cover the body or a curve.
 """
 from __future__ import annotations
 
@@ -125,7 +126,8 @@ def _panels(plt, points, values, titles, label, body, spacing, marker, trace, ze
         ax.set_aspect("equal")
         ax.tick_params(labelsize=7)
         if zero_label and zero.any():
-            ax.legend(handles=[Patch(color="0.75", label=zero_label)], loc="upper right", fontsize=7, framealpha=0.8)
+            ax.legend(handles=[Patch(color="0.75", label=zero_label)], loc="upper center", fontsize=7,
+                      bbox_to_anchor=(0.5, -0.12 - 0.02 * min(height / width, 3.0)), frameon=False)  # below: never over the body
         if shared is False or k == len(points) - 1:
             fig.colorbar(im, ax=ax if shared is False else axes.ravel().tolist(), label=label, shrink=0.9)
     return fig
@@ -145,7 +147,7 @@ def _lines(plt, points, values, titles, label, marker, crack, zero_label, unit):
     ax.grid(True, alpha=0.3)
     if zero_label:
         ax.plot([], [], " ", label=f"gaps: {zero_label}")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the plot, never over a line
     return fig
 
 
