@@ -122,3 +122,152 @@ def machine() -> str:
         pass
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return f"{cpu}, {cores} cores, {platform.system()} {platform.release()}"
+
+
+# --- PETSc options that nothing used ------------------------------------------------------------
+
+# Read by PETSc only when it finalizes (after any report): never "unused" while a run goes on.
+READ_AT_FINALIZE = frozenset({"options_left", "options_view"})
+# Options PETSc reads when it starts (no object's -help lists them), for the nearest-name search.
+GLOBAL_OPTIONS = ("help", "version", "info", "log_view", "log_view_memory", "log_trace", "log_all", "history",
+                  "options_file", "options_left", "options_view", "options_monitor", "malloc_debug", "malloc_dump",
+                  "malloc_view", "memory_view", "objects_dump", "on_error_abort", "on_error_attach_debugger",
+                  "fp_trap", "check_pointer_intensity", "no_signal_handler", "start_in_debugger")
+
+
+def _petsc_library():
+    """The PETSc shared library this process runs (ctypes), for the C calls petsc4py 3.18 lacks."""
+    import ctypes
+
+    with open("/proc/self/maps") as maps:  # Linux: the library petsc4py loaded, so the same options database
+        for line in maps:
+            path = line.split()[-1]
+            if "libpetsc" in os.path.basename(path) and ".so" in path:
+                return ctypes.CDLL(path)
+    raise OSError("the PETSc library is not mapped in this process")
+
+
+def unused_options() -> list[tuple[str, str | None]]:
+    """(name without its dash, value) of every option of PETSc's database that nothing has read so
+    far: PETSc's own list (PetscOptionsLeftGet, what -options_left prints at the end), less the
+    options PETSc reads only when it finalizes."""
+    import ctypes
+
+    import numpy
+    from petsc4py import PETSc
+
+    lib = _petsc_library()
+    index = ctypes.c_int64 if numpy.dtype(PETSc.IntType).itemsize == 8 else ctypes.c_int32
+    n, names, values = index(), ctypes.POINTER(ctypes.c_char_p)(), ctypes.POINTER(ctypes.c_char_p)()
+    if lib.PetscOptionsLeftGet(None, ctypes.byref(n), ctypes.byref(names), ctypes.byref(values)):
+        raise OSError("PetscOptionsLeftGet failed")
+    try:
+        left = [(names[i].decode(), values[i].decode() if values[i] else None) for i in range(n.value)]
+    finally:
+        lib.PetscOptionsLeftRestore(None, ctypes.byref(n), ctypes.byref(names), ctypes.byref(values))
+    return [(name, value) for name, value in left if name not in READ_AT_FINALIZE]
+
+
+_KNOWN: list[str] = []  # known_options() of this process (PETSc prints an object's -help once per process)
+
+
+def known_options() -> list[str]:
+    """The option names (without a prefix or dash) that PETSc's solvers read: what ``-help`` prints
+    for a KSP with a MUMPS Cholesky factor and for a SLEPc EPS (with its ST, BV, DS and RG), captured
+    from a small solve on this process, plus the options PETSc reads when it starts."""
+    import ctypes
+    import re
+    import tempfile
+
+    from petsc4py import PETSc
+
+    if _KNOWN:
+        return list(_KNOWN)
+    options = PETSc.Options()
+    had_help = options.hasName("help")
+    libc = ctypes.CDLL(None)
+    sys.stdout.flush()
+    saved = os.dup(1)
+    objects = []
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 1)
+        try:
+            if not had_help:
+                options.setValue("-help", "")
+            A = PETSc.Mat().createAIJ([2, 2], nnz=1, comm=PETSc.COMM_SELF)
+            objects.append(A)
+            A.setValue(0, 0, 2.0)
+            A.setValue(1, 1, 2.0)
+            A.assemble()
+            ksp = PETSc.KSP().create(PETSc.COMM_SELF)
+            objects.append(ksp)
+            ksp.setOperators(A)  # the default Krylov method: its -help lists the tolerances too
+            ksp.getPC().setType("cholesky")
+            if PETSc.Sys.hasExternalPackage("mumps"):
+                ksp.getPC().setFactorSolverType("mumps")
+            ksp.setFromOptions()
+            ksp.setUp()
+            try:
+                from slepc4py import SLEPc
+
+                eps = SLEPc.EPS().create(PETSc.COMM_SELF)
+                objects.append(eps)
+                eps.setOperators(A)
+                eps.setFromOptions()
+            except ImportError:
+                pass
+        finally:
+            for obj in reversed(objects):
+                obj.destroy()
+            if not had_help:
+                options.delValue("-help")
+            libc.fflush(None)  # PETSc's stdout is C's: flushed into the capture before it is undone
+            os.dup2(saved, 1)
+            os.close(saved)
+        captured.seek(0)
+        text = captured.read().decode(errors="replace")
+    _KNOWN[:] = sorted(set(re.findall(r"^\s*-([A-Za-z][A-Za-z0-9_]*)", text, flags=re.M)) | set(GLOBAL_OPTIONS))
+    return list(_KNOWN)
+
+
+def nearest_option(name: str, known: list[str]) -> str | None:
+    """The valid option nearest to `name` (difflib): a known name after any prefix of `name` that
+    ends in an underscore (``solve_``, ``solve_l1_``), so that a misspelt ``solve_ksp_tpye`` is
+    ``solve_ksp_type``; None when nothing is close."""
+    import difflib
+
+    best, nearest = 0.8, None  # difflib's ratio of the part after the prefix, at least 0.8
+    for cut in [0] + [i + 1 for i, c in enumerate(name) if c == "_"]:
+        rest = name[cut:]
+        for option in difflib.get_close_matches(rest, known, n=1, cutoff=best):
+            ratio = difflib.SequenceMatcher(None, rest, option).ratio()
+            if option != rest and ratio >= best:
+                best, nearest = ratio, name[:cut] + option
+    return nearest
+
+
+def unused_option_warnings(ignore=()) -> list[str]:
+    """One warning per PETSc option that nothing read (misspelt, or for a solver the run does not
+    use), naming the nearest valid option; [] when every option was read (or PETSc cannot say).
+    Options named in `ignore` are left out (those an earlier command of this process set)."""
+    try:
+        left = [(name, value) for name, value in unused_options() if name not in set(ignore)]
+        if not left:
+            return []
+        known = known_options()
+    except (OSError, AttributeError, ValueError):  # no /proc, no libpetsc symbol: no warning rather than a failed run
+        return []
+    out = []
+    for name, value in left:
+        given = f"-{name}" + (f" {value}" if value not in (None, "") else "")
+        cuts = [0] + [i + 1 for i, c in enumerate(name) if c == "_"]
+        nearest = nearest_option(name, known)
+        if any(name[cut:] in known for cut in cuts):
+            hint = ("a valid option name, but no solver of this run read it: its prefix is not one this run uses, "
+                    "or its stage did not run")
+        elif nearest:
+            hint = f"misspelt? the nearest valid option is -{nearest}"
+        else:
+            hint = "no valid option is near it; check its spelling and its prefix (solve_ for the static solves)"
+        out.append(f"PETSc option {given} was not used (PETSc's unused options, as -options_left lists them): {hint}")
+    return out

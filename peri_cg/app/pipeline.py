@@ -38,6 +38,8 @@ class Runner:
         self.scene = scene
         self.plan = make_plan(scene, out_dir, force_invariance, 1 if comm is None else comm.getSize())
         self.context = Context(scene, self.plan, comm)
+        # PETSc options this run does not answer for (set by an earlier command of this process): cli.main
+        self.options_before: set[str] = set()
 
     def run(self) -> dict:
         context = self.context
@@ -73,6 +75,11 @@ class Runner:
         missing = [name for name in step.stage.needs if getattr(context, name) is None]
         if missing:  # the registry's order is wrong: a programming error, not the scene's
             raise RuntimeError(f"stage {step.name!r} needs {missing}, which no earlier stage provided")
+        if step.name == "report":  # every solver has read its options by now: PETSc's unused ones are warnings
+            from peri_cg.app.environment import unused_option_warnings
+
+            for text in unused_option_warnings(self.options_before):
+                context.warn(text)
         if context.rank0:
             log.info("stage %s ...", step.name)
         log_stage = PETSc.Log.Stage(step.name)
