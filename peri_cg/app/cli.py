@@ -89,8 +89,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``peri-cg`` (and ``python -m peri_cg``); returns the exit code."""
     own, petsc_args = split_argv(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(own)  # -h, --version and usage errors exit before PETSc starts
+    args.petsc_options_before = options_before(petsc_args)
     init_petsc(petsc_args)
     return int(args.func(args) or 0)
+
+
+def options_before(petsc_args: Sequence[str]) -> set[str]:
+    """The options already in PETSc's database that this command does not give (main called again
+    in one process): a run warns about the unused options of its own command only."""
+    if "petsc4py.PETSc" not in sys.modules:
+        return set()
+    from petsc4py import PETSc
+
+    given = {token[1:] for token in petsc_args if is_petsc_option(token)}
+    return set(PETSc.Options().getAll()) - given
 
 
 def _rank() -> int:
@@ -191,7 +203,9 @@ def _runner(args, force_invariance: bool = False):
     from peri_cg.app import pipeline
     from peri_cg.app import scene
 
-    return pipeline.Runner(scene.load(args.scene), args.out, PETSc.COMM_WORLD, force_invariance)
+    runner = pipeline.Runner(scene.load(args.scene), args.out, PETSc.COMM_WORLD, force_invariance)
+    runner.options_before = getattr(args, "petsc_options_before", set())
+    return runner
 
 
 def _estimates(runner, model) -> None:
@@ -220,8 +234,20 @@ def cmd_run(args) -> int:
 
     runner = _runner(args)
     report = runner.run()
-    _print(pipeline.markdown(report), f"wrote {', '.join(report['files'])} to {runner.plan.out_dir}")
+    _print(pipeline.markdown(report), closing_line(report, runner.plan.out_dir))
     return 0
+
+
+def closing_line(report: dict, out_dir: str) -> str:
+    """What the run wrote, and what it kept from an earlier run (a reused hierarchy.npz is not rewritten)."""
+    from peri_cg.files.cache import HIERARCHY_FILE
+
+    stage = next((s for s in report.get("stages", []) if s["name"] == "hierarchy_file"), None)
+    kept = [HIERARCHY_FILE] if (HIERARCHY_FILE in report["files"] and stage is not None and not stage["ran"]
+                                and stage["reason"].startswith("reused")) else []
+    wrote = [name for name in report["files"] if name not in kept]
+    return f"wrote {', '.join(wrote)} to {out_dir}" + (
+        f"; reused {', '.join(kept)} (same scene content, not rewritten)" if kept else "")
 
 
 @_scene_command
