@@ -77,7 +77,7 @@ def hierarchy_on(disc: Discretization, K0, labels: np.ndarray, comm, levels: int
     `build` (default: all) and for any other when first used. The hierarchy owns K0 from here."""
     check_levels(levels)
     method = method or Localized()
-    if not entry_of(method).distributed:
+    if levels > 0 and not entry_of(method).distributed:  # no coarse level: the method never runs
         raise InputError(f"coarsening method {method.name!r} builds its levels on one process; on the distributed "
                          f"route use one of the distributed methods (coarsening/methods.py)", field="coarsening.method")
     records = [Level(0, np.arange(disc.body.n_nodes), disc.body.volumes.copy(), PetscOperator(K0), disc.dof,
