@@ -192,6 +192,22 @@ def check_numbers(value, path: str, source: str, key: str | None = None) -> None
             check_numbers(item, f"{path}.{name}" if path else name, source, name)
 
 
+def check_statics(data: dict, source: str) -> None:
+    """Values the shape does not decide, checked on load (so `check` and `run` agree): every
+    tolerance of [outputs] and [coarsening] positive (a negative one flagged every level, and level 0
+    against itself), and a static error_vs_runtime with coarse levels to compare."""
+    for section in ("outputs", "coarsening"):
+        for key, value in data.get(section, {}).items():
+            if key.endswith("tolerance") and isinstance(value, NUM) and not isinstance(value, bool) and not value > 0:
+                raise SceneError(f"{source}: {section}.{key}: must be a positive number, got {value!r}; a tolerance "
+                                 f"is a relative difference, e.g. 1e-10")
+    levels = data.get("coarsening", {}).get("levels", 0)
+    if data.get("outputs", {}).get("error_vs_runtime") and "dynamics" not in data and levels == 0:
+        raise SceneError(f"{source}: outputs.error_vs_runtime: compares coarse levels with level 0, and "
+                         f"coarsening.levels = 0 builds none; set coarsening.levels = 1 or more, or remove "
+                         f"error_vs_runtime")
+
+
 def load(path: str) -> Scene:
     """Read and validate the shape of a scene file."""
     if not os.path.isfile(path):
@@ -229,6 +245,7 @@ def parse(data: dict, source: str = "<scene>", digest: str | None = None) -> Sce
                 schema = coarsening_schema(value, source)
             _check(value, schema, f"{name}.", source)
     check_numbers(data, "", source)
+    check_statics(data, source)
     digest = digest or hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
     return Scene(data, source, digest)
 

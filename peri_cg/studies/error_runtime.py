@@ -26,6 +26,7 @@ import numpy as np
 
 from peri_cg.coarsening.hierarchy import coarsen
 from peri_cg.coarsening.selection import level_nodes
+from peri_cg.errors import InputError
 from peri_cg.solvers.problem import Problem, solve
 from peri_cg.studies.invariance import displacement_difference, force_difference
 
@@ -74,6 +75,9 @@ def describe(options: dict) -> str:
 def sweep(body, K0, dof: int, problem: Problem, levels: int, comm, parts=None, keep=(), variants=None,
           exact_memory: float = EXACT_MEMORY, log=lambda *a: None) -> list[SweepRow]:
     """Rows of error against run time (see the module docstring)."""
+    if levels < 1:
+        raise InputError(f"error against run time compares coarse levels with level 0; give levels >= 1, got {levels}",
+                         field="coarsening.levels")
     keep = np.union1d(problem.nodes_to_keep(), np.asarray(keep, dtype=np.int64))
     variants = default_variants() if variants is None else variants
     base = coarsen(body, K0, dof, 0, keep)
