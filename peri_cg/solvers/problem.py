@@ -97,6 +97,11 @@ class Problem:
             if len(vec) != self.dof:
                 raise InputError(f"boundary condition {c.name!r} has {len(vec)} components; the body has "
                                  f"{self.dof} DOFs per node")
+        prescribed = [c for c in self.conditions if isinstance(c, Displacement) and any(v is not None for v in c.values)]
+        if self.conditions and not prescribed:
+            raise InputError("no displacement condition prescribes a component: with loads alone the body's rigid "
+                             "motions (translations, rotations; a uniform shift of a scalar field) are free, so K u = f "
+                             "has no unique solution; add a displacement condition on a region (e.g. clamp one end)")
 
     def check_supported(self, level: Level) -> None:
         """InputError if some piece of this level is not held by the displacement conditions."""
