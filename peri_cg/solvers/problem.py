@@ -196,6 +196,31 @@ def _check_stiffness(level: Level, fixed: np.ndarray) -> None:
                              f"prescribe those components with a Displacement condition, or widen the body")
 
 
+# A stiffness contrast (largest over smallest diagonal entry of the free DOFs) from which null pivots
+# are more likely round-off than a mechanism: the contrast bounds the condition number from below,
+# and at 1e8 the round-off of the stiff part (1e-16 of it) is 1e-8 of the soft part's stiffness.
+CONTRAST = 1e8
+
+
+def contrast_cause(error: Exception, diagonal: np.ndarray, fixed: np.ndarray) -> Exception:
+    """`error` (a singular system or block), re-worded when the free DOFs' stiffness contrast is
+    CONTRAST or more: the null pivots are then the round-off of a condition number at least that
+    large, and the fix is the contrast, not the horizon or the supports."""
+    free = np.ones(len(diagonal), dtype=bool)
+    free[fixed] = False
+    d = np.asarray(diagonal)[free]
+    if len(d) == 0 or not d.min() > 0 or d.max() / d.min() < CONTRAST:
+        return error
+    contrast = d.max() / d.min()
+    head = str(error).split("; likely cause")[0]
+    extra = {"field": "material"} if isinstance(error, InputError) else {}
+    return type(error)(f"{head}; cause: a stiffness contrast of {contrast:.1e} (largest over smallest diagonal entry "
+                       f"of K at the free DOFs), so K's condition number is at least {contrast:.1e} and its round-off "
+                       f"(about {contrast * np.finfo(float).eps:.0e} of the soft part's stiffness) makes pivots vanish, "
+                       f"not a zero-energy mechanism; fix: bring the materials' moduli within about {CONTRAST:.0e} "
+                       f"of each other (or solve level 0 only)", **extra)
+
+
 def petsc_failure(level: int, what: str, prefix: str, error) -> SolverError:
     """A PETSc.Error as a one-line SolverError: the level, what failed, the options prefix, and
     PETSc's own messages (most specific first, without its call stack) and error code."""
@@ -378,17 +403,20 @@ def solve(level: Level, problem: Problem, comm, prefix: str = "solve_", refineme
     fixed, values = problem.constraints(level)
     _check_stiffness(level, fixed)
     kind = op.factor_solver(comm)
-    if kind == "mumps":  # a sparse factorization: the constraints stay in place
-        points = None if problem.points0 is None else problem.points0[level.nodes]
-        system = in_place_system(op, f, fixed, values, level.dof, comm, points)
-    elif kind == "iterative":  # matrix-free: CG, preconditioned by a factored nearby level
-        system = matrix_free_system(op, f, fixed, values, comm)
-    else:
-        system = reduced_system(op, f, fixed, values, comm, scaling, level.index)
-    specific = f"{prefix}l{level.index}_"
-    with pp.destroying(system.A, system.b, system.x, system.P), pp.options_inherited(prefix, specific):
-        refine = _system_residual(op, f, fixed, system, kind != "mumps") if system.ksp_type == "preonly" else None
-        u, iterations, work = _ksp_solve(system, level.index, specific, comm, refinement_steps, refine)
+    try:  # null pivots (in the dense pivot check or the factorization): their cause, contrast or mechanism
+        if kind == "mumps":  # a sparse factorization: the constraints stay in place
+            points = None if problem.points0 is None else problem.points0[level.nodes]
+            system = in_place_system(op, f, fixed, values, level.dof, comm, points)
+        elif kind == "iterative":  # matrix-free: CG, preconditioned by a factored nearby level
+            system = matrix_free_system(op, f, fixed, values, comm)
+        else:
+            system = reduced_system(op, f, fixed, values, comm, scaling, level.index)
+        specific = f"{prefix}l{level.index}_"
+        with pp.destroying(system.A, system.b, system.x, system.P), pp.options_inherited(prefix, specific):
+            refine = _system_residual(op, f, fixed, system, kind != "mumps") if system.ksp_type == "preonly" else None
+            u, iterations, work = _ksp_solve(system, level.index, specific, comm, refinement_steps, refine)
+    except SingularSystem as error:
+        raise contrast_cause(error, op.diagonal(), fixed) from None
     residual = op.extended_product(u) - f
     forces = {}
     for c in problem.conditions:

@@ -62,6 +62,11 @@ def run_invariance(context: Context) -> None:
         judge_difference(context, r, worst)
 
 
+# A level-0 stiffness contrast from which a round-off warning names it (1e6: 1e-10 of the soft part is
+# 1e-16 of the stiff one, the tolerance's default against machine epsilon).
+ROUNDOFF_CONTRAST = 1e6
+
+
 def judge_difference(context: Context, r, worst: float) -> None:
     """A level's difference to level 0 against what its method bounds. An exact level (error
     bound 0) is held to the invariance tolerance: above it the cause is round-off. An approximate
@@ -74,8 +79,12 @@ def judge_difference(context: Context, r, worst: float) -> None:
     bound = float(level.stats.get("error_bound", 0.0) or 0.0)
     if r.level == 0 or bound == 0.0:
         if worst > plan.tolerance:
+            diagonal = np.abs(context.hierarchy[0].operator.diagonal())
+            contrast = diagonal.max() / diagonal.min() if diagonal.min() > 0 else np.inf
+            why = (f"; K^0's stiffness contrast (largest over smallest diagonal entry) is {contrast:.1e}, so its "
+                   f"condition number is at least that" if contrast >= ROUNDOFF_CONTRAST else "")
             context.warn(f"level {r.level} differs from level 0 by {worst:.2e}, above the invariance tolerance "
-                         f"{plan.tolerance:.0e}: round-off in this level's operator or solve (see "
+                         f"{plan.tolerance:.0e}: round-off in this level's operator or solve{why} (see "
                          f"outputs.stability for its condition number)")
         return
     u = context.solutions[r.level].u.ravel()
