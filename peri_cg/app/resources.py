@@ -256,7 +256,8 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
     columns = series * (watched + 5)
     every = settings.get("output_every") or max(1, math.ceil(steps / 20))
     frames = min(steps // every + 2, 200)
-    seconds += 3 * FIGURE_SECONDS + series * frames * VTU_SECONDS + steps * columns * CSV_VALUE_SECONDS
+    seconds += (3 * DYNAMICS_FIGURE_SECONDS + series * (frames * VTU_SECONDS + 0.05)
+                + steps * columns * CSV_VALUE_SECONDS)
     # the run in progress holds its list of steps (an array each) besides the histories kept so far
     peak = held + (steps + 1.0) * (8.0 * n0 + 120.0) + largest + steps * columns * 40.0
     return {"stage": "dynamics", "bytes": peak, "seconds": seconds, "steps": steps, "field": field}
@@ -266,6 +267,7 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
 
 # A matplotlib figure, a VTU file, a value of a CSV table (formatted), measured on the shipped scenes.
 FIGURE_SECONDS, VTU_SECONDS, CSV_VALUE_SECONDS = 1.0, 0.01, 1.5e-6
+DYNAMICS_FIGURE_SECONDS = 0.3  # a panel figure of the dynamics' histories or energies (lines, no field)
 
 
 def output_estimates(plan, model, sizes: list[int]) -> list[dict]:

@@ -267,8 +267,9 @@ class Localized(Coarsener):
         return float(n_m) * min(n_m, (2 * self.coupling_reach(radius) + 1) ** dim * dim)
 
     def estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
-        """One sparse factorization per group of `group`^d level nodes (3/4 of them: the others reuse
-        one), each of a patch of p = min(n0, d (2^m (2 radius + group + 2))^d) DOFs: 7500 p^1.5 flops
+        """One sparse factorization per group of `group`^d level nodes (3/4 of them, and a share 1 - p/n0
+        on a body not much larger than a patch: the others reuse one), each of a patch of p = min(n0,
+        d (2^m (2 radius + group + 2))^d) DOFs: 7500 p^1.5 flops
         (2D; 200 p^2 in 3D) with the correctors' solves, and its factor (12 B x fill 4 x the patch's
         nonzeros) kept while the level is built (plate_distributed_2d, radius 4: 0.8 and 1.0 GB at its
         levels 1 and 2, 10 and 17 s); P's rows and K^m's; the certificate's factorization of K_ff. A
@@ -282,8 +283,10 @@ class Localized(Coarsener):
         per_row = max(nonzeros0 / max(n0, 1), 1.0)
         group = self.group or max(1, radius // 2)
         scale = max(n0 / max(n_m, 1), 1.0) ** (1.0 / dim)  # 2^m
-        patch = min(float(n0), (scale * (2 * radius + group + 2)) ** dim * dim)
-        factorizations = max(1.0, 0.75 * n_m / (dim * group**dim))
+        reach = (scale * (2 * radius + group + 2)) ** dim * dim
+        patch = min(float(n0), reach)
+        # patches as large as the body repeat (the same node set: one factorization reused)
+        factorizations = max(1.0, 0.75 * n_m / (dim * group**dim) * max(0.02, 1.0 - reach / n0))
         flops = factorizations * (7500.0 * patch**1.5 if dim <= 2 else 200.0 * patch**2)
         searched = 1.0 if self.radius is not None else 1.5
         nonzeros_P = n0 * min(n_m, (2 * (radius + group) + 3) ** dim * dim)

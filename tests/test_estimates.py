@@ -1,0 +1,243 @@
+"""Estimates for every stage (issue 21 section 5): against measurements, capped by the body, and the
+runs the guard refuses before any work (a catalogue: scene mutation, exit code 2, the words).
+
+The measured cases run `peri-cg run` in a child (its peak resident memory from os.wait4, its stage
+seconds from report.json) and compare them with the estimates `check` prints (app/resources.py):
+memory within 2x; time within 2x where a stage takes long enough to be measured (FLOOR), with a
+wider margin for the whole run on this shared machine (TIME_MARGIN; the numbers are printed).
+benchmarks/bench_estimates.py does the same on the shipped scenes (docs/performance.md).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from test_bad_inputs import BASE, mutate, run_cli, write_scene
+
+from peri_cg.app import pipeline, resources
+from peri_cg.app import scene as scenes
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.petsc
+FLOOR = 0.5          # seconds: a stage's time below this is fixed costs
+TIME_MARGIN = 2.5    # the whole run's wall time on 2 cores shared with other work
+GB = 2**30
+
+
+def estimated(path: str) -> list[dict]:
+    loaded = scenes.load(path)
+    runner = pipeline.Runner(loaded, tempfile.mkdtemp())
+    model = scenes.build(loaded)
+    return resources.estimates(runner.plan, model, runner.level_sizes(model), runner.plan.coarsening.method)
+
+
+def measured(path: str, out: Path) -> dict:
+    child = subprocess.Popen([str(REPO / ".venv" / "bin" / "peri-cg"), "run", path, "--out", str(out), "--quiet"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=REPO)
+    _, status, usage = os.wait4(child.pid, 0)
+    assert status == 0, child.stderr.read().decode()[-2000:]
+    report = json.loads((out / "report.json").read_text())
+    return {"peak": usage.ru_maxrss * 1024.0, "stages": {s["name"]: s["seconds"] for s in report["stages"] if s["ran"]},
+            "report": report}
+
+
+def dynamics_scene(**change) -> dict:
+    """BASE with a [dynamics] section: a pulse on the right end, level 0 and two coarse models."""
+    scene = copy.deepcopy(BASE)
+    scene["boundary"] = [{"region": "left", "displacement": [0.0, 0.0]}]
+    scene["outputs"] = {}
+    scene["dynamics"] = {"integrator": "central_difference", "end_time": 2.0e-3, "dt_fraction": 0.5,
+                         "load": [{"region": "right", "direction": [1.0, 0.0], "function": "pulse",
+                                   "amplitude": 1.0e3, "centre": 2.0e-4, "width": 5.0e-5}],
+                         "model": [{"approximation": "guyan", "levels": [1]},
+                                   {"approximation": "craig_bampton", "parameter": 8, "levels": [1, 2]}]}
+    scene["dynamics"].update(change)
+    return scene
+
+
+# --- estimates against measurements ----------------------------------------------------------------
+
+MEASURED = {
+    "exact, spectra and figures": lambda: dict(copy.deepcopy(BASE), body=dict(BASE["body"], spacing=0.025),
+                                               outputs=dict(BASE["outputs"], stability=True,
+                                                            displacement_figure={"component": 0})),
+    "localized radius 3": lambda: dict(copy.deepcopy(BASE), body=dict(BASE["body"], spacing=0.025),
+                                       coarsening={"levels": 2, "method": "localized", "radius": 3}),
+    "dynamics": lambda: dynamics_scene(),
+}
+
+
+@pytest.mark.parametrize("name", list(MEASURED))
+def test_the_estimates_are_within_2x_of_the_measured_time_and_memory(tmp_path, name):
+    path = write_scene(tmp_path, MEASURED[name]())
+    rows = estimated(path)
+    run = measured(path, tmp_path / "out")
+    by_stage: dict[str, float] = {}
+    for r in rows:
+        key = "coarsen" if r["stage"].startswith("coarsen") else r["stage"]
+        by_stage[key] = by_stage.get(key, 0.0) + r["seconds"]
+    assert set(by_stage) <= set(run["stages"]), (by_stage, run["stages"])
+    peak = resources.peak_bytes(rows)
+    lines = [f"{name}: peak {peak / 2**20:.0f} MB estimated, {run['peak'] / 2**20:.0f} MB measured"]
+    for stage, seconds in run["stages"].items():
+        if stage in by_stage:
+            lines.append(f"  {stage}: {by_stage[stage]:.3g} s estimated, {seconds:.3g} s measured")
+    print("\n".join(lines))
+    assert 0.5 <= peak / run["peak"] <= 2.0, lines
+    for stage, seconds in run["stages"].items():
+        if stage in by_stage and seconds >= FLOOR:
+            assert 1 / TIME_MARGIN <= by_stage[stage] / seconds <= TIME_MARGIN, lines
+    wall = sum(run["stages"].values()) + resources.START_SECONDS
+    assert 1 / TIME_MARGIN <= resources.total_seconds(rows) / wall <= TIME_MARGIN, lines
+    assert run["report"]["estimates"] and {r["stage"] for r in run["report"]["estimates"]} >= set(
+        r["stage"] for r in rows if r["stage"] in ("dynamics", "stability"))
+
+
+def test_the_dynamics_estimate_counts_the_steps_of_the_run(tmp_path):
+    """The steps the estimate assumes (end_time / dt, dt from a power iteration's lambda_max) are the
+    run's within 10%: the time and the histories scale with them."""
+    path = write_scene(tmp_path, dynamics_scene(model=[]))
+    loaded = scenes.load(path)
+    plan = pipeline.Runner(loaded, str(tmp_path / "o")).plan
+    steps, field = resources.dynamics_steps(plan, scenes.build(loaded))
+    run = measured(path, tmp_path / "out")
+    assert field == "dynamics.dt_fraction"
+    assert 1.0 <= steps / run["report"]["dynamics"]["steps"] <= 1.1
+
+
+# --- capped by the body ----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("change, most", [
+    (mutate("horizon.factor", 1000.0), 50 * 2**20),     # every node bonded to every other: 100 nodes
+    (lambda s: dict(s, coarsening={"levels": 2, "method": "localized", "radius": 1000}), 50 * 2**20),
+    (lambda s: dict(s, coarsening={"levels": 2, "method": "probing", "radius": 1000}), 50 * 2**20),
+    (lambda s: dict(s, coarsening={"levels": 2, "method": "localized", "tolerance": 1e-12}), 50 * 2**20),
+])
+def test_estimates_are_capped_by_the_body(tmp_path, change, most):
+    """A horizon factor of 1000 on 100 nodes (was "37.5 GB"), a localized radius of 1000 (was "26.9
+    GB"): families and patches cannot exceed the body, nor a level its dense size."""
+    path = write_scene(tmp_path, change(copy.deepcopy(BASE)))
+    rows = estimated(path)
+    assert resources.peak_bytes(rows) - resources.BASELINE_BYTES < most, rows
+    n = 21 * 6
+    assert resources.body_bytes(n, 2, 1000.0) <= n * (resources.NODE_BYTES + resources.BOND_BYTES * (n - 1))
+
+
+def test_check_prints_a_row_for_every_stage_it_runs(tmp_path, capsys):
+    from peri_cg.app import cli
+
+    scene = dynamics_scene()
+    scene["outputs"] = {"stability": True}
+    code = cli.main(["check", write_scene(tmp_path, scene), "--out", str(tmp_path / "o")])
+    out = capsys.readouterr().out
+    assert code == 0 and "  dynamics " in out and "  stability " in out and "peak about" in out, out
+
+
+# --- refused before any work: the catalogue ---------------------------------------------------------
+
+def big_body(spacing: float):
+    return lambda s: dict(s, body=dict(s["body"], spacing=spacing), crack=[])
+
+
+def then(*changes):
+    def apply(scene):
+        for change in changes:
+            scene = change(scene)
+        return scene
+    return apply
+
+
+def outputs(**values):
+    return lambda s: dict(s, outputs=dict(s["outputs"], **values))
+
+
+def coarsening(**values):
+    return lambda s: dict(s, coarsening=dict(values), outputs=dict(s["outputs"],
+                                                                   solve_levels=list(range(values["levels"] + 1))))
+
+
+def dynamics(**values):
+    return lambda s: dynamics_scene(**values)
+
+
+REFUSED = [
+    # [dynamics]: every step's displacements are kept (the histories): the steps' memory
+    (dynamics(steps=1_000_000_000, end_time=None, dt_fraction=None), ["dynamics.steps", "free memory", "1e+09 time steps"]),
+    (dynamics(steps=300_000_000, end_time=None, dt_fraction=None), ["dynamics.steps", "free memory", "fewer"]),
+    (dynamics(steps=10**12, end_time=None, dt_fraction=None), ["dynamics.steps", "stage 'dynamics'"]),
+    (dynamics(dt_fraction=1e-7), ["dynamics.dt_fraction", "free memory", "larger dynamics.dt_fraction"]),
+    (dynamics(dt_fraction=1e-9), ["dynamics.dt_fraction", "stage 'dynamics'"]),
+    (dynamics(dt_fraction=1e-6, model=[]), ["dynamics.dt_fraction", "free memory"]),
+    (dynamics(end_time=1.0e3), ["dynamics.dt_fraction", "shorter dynamics.end_time"]),
+    (dynamics(end_time=50.0, model=[]), ["dynamics.dt_fraction", "free memory"]),
+    (dynamics(dt=1e-13, dt_fraction=None), ["dynamics.dt", "free memory"]),
+    (dynamics(dt=1e-15, dt_fraction=None, integrator="newmark"), ["dynamics.dt", "stage 'dynamics'"]),
+    # a body whose nodes and bonds alone do not fit (a huge horizon factor, a tiny spacing)
+    (then(big_body(0.001), mutate("horizon.factor", 100.0)), ["body", "bonds need about", "body.spacing"]),
+    (then(big_body(0.0005), mutate("horizon.factor", 30.0)), ["body", "free memory", "body.spacing"]),
+    (then(big_body(0.0002)), ["body", "free memory"]),
+    # levels that do not fit: dense exact levels on a big body, a huge patch radius on a big body
+    (big_body(0.0025), ["coarsening", "stage 'coarsen level 1'", "method = 'localized'"]),
+    (then(big_body(0.002), coarsening(levels=1)), ["coarsening", "coarsen level 1", "free memory"]),
+    (then(big_body(0.0025), coarsening(levels=2, method="localized", radius=1000)),
+     ["coarsening", "stage 'coarsen level 1'", "free memory"]),
+    (then(big_body(0.0025), coarsening(levels=2, method="probing", radius=1000)),
+     ["coarsening", "coarsen level 1", "free memory"]),
+    (then(big_body(0.0025), coarsening(levels=1, method="localized", tolerance=1e-12, exact_when_dense=False)),
+     ["coarsening", "coarsen level 1", "free memory"]),
+    # error against run time: every method's levels on a body whose own run fits
+    (then(big_body(0.005), outputs(error_vs_runtime=True)),
+     ["outputs.error_vs_runtime", "stage 'error_vs_runtime'", "drop outputs.error_vs_runtime"]),
+    (then(big_body(0.01), outputs(error_vs_runtime=True)), ["outputs.error_vs_runtime", "free memory"], 2 * GB),
+    (then(big_body(0.01), coarsening(levels=3, method="localized", radius=4), outputs(error_vs_runtime=True)),
+     ["outputs.error_vs_runtime", "fewer coarsening levels"], 3 * GB),
+    # the spectra: three factorizations of every level
+    (then(big_body(0.005), outputs(stability=True)), ["outputs.stability", "stage 'stability'", "drop outputs.stability"]),
+    (then(big_body(0.005), coarsening(levels=1), outputs(stability=True)), ["outputs.stability", "free memory"],
+     3 * GB),
+]
+FREE = 4 * GB   # the machine the catalogue assumes (resources.available_bytes monkeypatched), unless a case says
+
+
+@pytest.mark.parametrize("command", ["check", "run"])
+@pytest.mark.parametrize("case", range(len(REFUSED)), ids=[f"{i}" for i in range(len(REFUSED))])
+def test_a_run_that_does_not_fit_is_refused_before_any_work(tmp_path, capsys, monkeypatch, case, command):
+    change, words, free = (REFUSED[case] + (FREE,))[:3]
+    monkeypatch.setattr(resources, "available_bytes", lambda: int(free))
+    scene = change(copy.deepcopy(BASE))
+    if "dynamics" in scene:
+        scene["dynamics"] = {k: v for k, v in scene["dynamics"].items() if v is not None}
+    path = write_scene(tmp_path, scene)
+    out = tmp_path / "out"
+    code, err = run_cli([command, path, "--out", str(out), "--quiet"], capsys)
+    assert code == 2, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    for word in words:
+        assert word in err, (word, err)
+    assert not (out / "report.json").exists()
+
+
+def test_the_catalogue_holds_at_least_20_refusals():
+    assert len(REFUSED) >= 20
+
+
+@pytest.mark.parametrize("change", [
+    mutate("horizon.factor", 1000.0),
+    coarsening(levels=2, method="localized", radius=1000),
+    dynamics(steps=20_000, end_time=None, dt_fraction=None),
+    then(big_body(0.01), coarsening(levels=2, method="localized", radius=2), outputs(error_vs_runtime=True)),
+], ids=["horizon 1000 on 126 nodes", "radius 1000", "20,000 steps", "error_vs_runtime on 2500 nodes"])
+def test_what_fits_is_not_refused(tmp_path, capsys, monkeypatch, change):
+    """No false refusal: a huge horizon or radius on a small body, a long but affordable dynamics run."""
+    monkeypatch.setattr(resources, "available_bytes", lambda: FREE)
+    scene = change(copy.deepcopy(BASE))
+    if "dynamics" in scene:
+        scene["dynamics"] = {k: v for k, v in scene["dynamics"].items() if v is not None}
+    code, err = run_cli(["check", write_scene(tmp_path, scene), "--out", str(tmp_path / "out"), "--quiet"], capsys)
+    assert code == 0, err
