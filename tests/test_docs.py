@@ -178,3 +178,30 @@ def test_scenes_table_lists_every_shipped_scene():
     assert sorted(listed) == shipped, f"not in the table: {sorted(set(shipped) - set(listed))}; " \
                                       f"not shipped: {sorted(set(listed) - set(shipped))}"
     assert len(listed) == len(set(listed))
+
+
+# --- timings: measured, dated -------------------------------------------------------------------
+
+DURATION = re.compile(r"\b\d[\d,.]*(?:–\d[\d,.]*)? (?:s|min)\b")
+MEASURED = re.compile(r"measured 20\d\d-\d\d-\d\d")
+
+
+def test_readme_timings_are_measured_and_dated():
+    """A paragraph of README.md that states a run's duration says when it was measured (and the
+    figures come from that measurement, not an estimate): "about 15 s" undated fails."""
+    readme = (REPO / "README.md").read_text()
+    paragraphs = [p for p in re.split(r"\n\s*\n", readme) if not p.lstrip().startswith(("|", "```"))]
+    timed = [p for p in paragraphs if DURATION.search(p)]
+    assert timed, "README.md states no timing (the demo's run time belongs in the quick start)"
+    undated = [p for p in timed if not MEASURED.search(p)]
+    assert not undated, f"timings without a measurement date: {undated}"
+
+
+def test_scene_table_timings_are_measured_or_cited():
+    text = SCENES_MD.read_text()
+    rows = [row for row in text[text.index("## Shipped scenes"):].splitlines() if row.startswith("| `")]
+    timed = [row for row in rows if DURATION.search(row)]
+    assert any("bar_pulse_dynamics" in row for row in timed)
+    unsourced = [row for row in timed if not (MEASURED.search(row) or "docs/performance.md" in row
+                                             or "benchmarks/" in row)]
+    assert not unsourced, f"timings with no date or source: {unsourced}"
