@@ -93,11 +93,10 @@ def grouped(rows: list[dict]) -> dict[str, float]:
     return out
 
 
-def ratio(estimated: float, measured: float) -> str:
-    return f"{estimated / measured:.2f}" if measured > 0 else "-"
+def table(results: dict, short: bool = False) -> tuple[str, list[str]]:
+    """The table and the misses of 2x; `short`: without the stages under FLOOR (the docs')."""
+    from peri_cg.app import resources
 
-
-def table(results: dict) -> tuple[str, list[str]]:
     lines = ["| scene | stage | estimated s | measured s | ratio |", "|---|---|---:|---:|---:|"]
     misses = []
     for name, (rows, peak, measured, note) in results.items():
@@ -109,15 +108,14 @@ def table(results: dict) -> tuple[str, list[str]]:
             if stage not in est:
                 continue
             if seconds < FLOOR:
-                lines.append(f"| {name} | {stage} | {est[stage]:.3g} | {seconds:.3g} | (under {FLOOR} s) |")
+                if not short:
+                    lines.append(f"| {name} | {stage} | {est[stage]:.3g} | {seconds:.3g} | (under {FLOOR} s) |")
                 continue
             r = est[stage] / seconds
             lines.append(f"| {name} | {stage} | {est[stage]:.3g} | {seconds:.3g} | {r:.2f} |")
             if not 0.5 <= r <= 2.0:
                 misses.append(f"{name} {stage}: {r:.2f}")
-        from peri_cg.app.resources import total_seconds
-
-        total = total_seconds(rows)
+        total = resources.total_seconds(rows)
         r = total / measured["wall"]
         lines.append(f"| {name} | **whole run** | {total:.3g} | {measured['wall']:.3g} | {r:.2f} |")
         if measured["wall"] >= FLOOR and not 0.5 <= r <= 2.0:
@@ -153,12 +151,14 @@ def main() -> int:
                         json.dump(measured_all, f, indent=1)
             rows, peak = estimate(path)
         results[name] = (rows, peak, measured_all[name], note)
-    text, misses = table(results)
     command = "    .venv/bin/python benchmarks/bench_estimates.py --write-docs"
-    body = "\n".join([f"Measured {time.strftime('%Y-%m-%d', time.gmtime())} on this machine (2 shared cores):", "",
-                      command, "", text, "",
-                      "Outside 2x: " + ("; ".join(misses) if misses else "none") + "."])
-    print(body)
+
+    def body(short: bool) -> str:
+        text, misses = table(results, short)
+        return "\n".join([f"Measured {time.strftime('%Y-%m-%d', time.gmtime())} on this machine (2 shared cores):",
+                          "", command, "", text, "",
+                          "Outside 2x: " + ("; ".join(misses) if misses else "none") + "."])
+    print(body(False))
     if args.save:
         with open(args.save, "w") as f:
             json.dump(measured_all, f, indent=1)
@@ -166,7 +166,7 @@ def main() -> int:
         sys.path.insert(0, str(REPO / "benchmarks"))
         from _docs import write_section
 
-        write_section(REPO / "docs" / "performance.md", "estimates", body)
+        write_section(REPO / "docs" / "performance.md", "estimates", body(True))
     return 0
 
 

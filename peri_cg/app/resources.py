@@ -151,15 +151,14 @@ def level_nonzeros(method, n0: float, nonzeros0: float, n_m: float, dim: int) ->
 # --- error against run time (studies/error_runtime.py) --------------------------------------------
 
 def error_vs_runtime_estimate(n0: float, nonzeros0: float, dofs: list[float], dim: int) -> dict:
-    """Every variant of the stage (app/stages/study.py) builds levels 1..M from level 0 and solves
+    """Every variant of the stage (app/stages/study.py, the study's TOLERANCES) builds levels 1..M from level 0 and solves
     each: the sum of their estimates (the exact variant where its dense levels fit the study's
     limit); the memory of the largest variant's hierarchy with its largest solve, plus K^0's parts."""
-    from peri_cg.app.stages.study import TOLERANCES
     from peri_cg.coarsening.methods import make
     from peri_cg.studies import error_runtime
 
     seconds, peak = solve_cost(None, n0, nonzeros0, n0, dim, 0)["flops"] / FLOPS_PER_SECOND, 0.0
-    for name, options in error_runtime.default_variants(radii=(), tolerances=TOLERANCES):
+    for name, options in error_runtime.default_variants(radii=(), tolerances=error_runtime.TOLERANCES):
         if name == "exact" and max(dofs[1:], default=0) ** 2 * 8 > error_runtime.EXACT_MEMORY:
             continue
         variant, held, solves = make(name, **options), 0.0, 0.0

@@ -74,10 +74,10 @@ class Exact(Coarsener):
         return LevelBuild(K, None, {"error_bound": 0.0})
 
     def estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
-        """A dense n_m x n_m level; MUMPS's Schur step costs about n0^1.5 (2D) or n0^2 (3D) for the
-        factorization plus n_m^2 per separator front: 8 n_m^2 sqrt(n0) in 2D, 30 in 3D (the
-        composite bar's 3 levels in 1.8 s, block_3d's 2 in 1.7 s; docs/performance.md)."""
-        factor = n0 ** (1.5 if dim <= 2 else 2.0) * 50.0
+        """A dense n_m x n_m level; MUMPS's Schur step costs a factorization of K^0 (as level 0's solve:
+        2.1e4 n0^1.25 flops in 2D, 150 n0^2 in 3D) plus n_m^2 per separator front: 8 n_m^2 sqrt(n0) in
+        2D, 30 in 3D (the composite bar's 3 levels in 1.8 s, block_3d's 2 in 1.7 s; docs/performance.md)."""
+        factor = 2.1e4 * n0**1.25 if dim <= 2 else 150.0 * n0**2
         front = 8.0 if dim <= 2 else 30.0
         return {"bytes": 8 * n_m**2 * 2 + 20 * nonzeros0, "flops": factor + front * n_m**2 * n0 ** 0.5}
 

@@ -50,6 +50,7 @@ from peri_cg.coarsening.base import Coarsener, LevelBuild, RowsOf, SparseTransfe
 from peri_cg.coarsening.certificates import beyond_first_order, certificate, work_error_interval
 from peri_cg.coarsening.exact import ExactTransfer
 from peri_cg.coarsening.layout import free_mask
+from peri_cg.coarsening import sizing
 from peri_cg.coarsening.patches import Builder
 from peri_cg.errors import InputError
 from peri_cg.linalg.operator import SparseOperator
@@ -244,67 +245,18 @@ class Localized(Coarsener):
         return hierarchy.memo[key]
 
     def dense_estimate(self, n0: int, n_m: int, dim: int) -> int:
-        """The radius the estimates assume, negative when `dense_anyway` would build the level exact:
-        the radius DECAY predicts for the tolerance couples DENSE_FRACTION of the level's node pairs on
-        a body taken as a square (cube) of the level's nodes (the sizes carry no shape; d DOFs per
-        node), and the dense K^m fits EXACT_BYTES. Without a tolerance: `radius` (6 when unset)."""
-        tolerance = self.tolerance if self.tolerance is not None else self.operator_tolerance
-        if self.radius is not None or tolerance is None:
-            return self.radius or 6
-        radius = max(self.FIRST_RADIUS, int(np.ceil(np.log(tolerance) / np.log(self.DECAY))))
-        if self.exact_when_dense and 8.0 * n_m * n_m <= EXACT_BYTES:
-            side = max((n_m / dim) ** (1.0 / dim), 1.0)
-            if min(1.0, (2 * self.coupling_reach(radius) + 1) / side) ** dim >= DENSE_FRACTION:
-                return -radius
-        return radius
+        """The radius the estimates assume, negative for a level `dense_anyway` builds exact (coarsening/sizing.py)."""
+        return sizing.dense(self, n0, n_m, dim, DENSE_FRACTION, EXACT_BYTES)
 
     def nonzeros_estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> float:
-        """Entries of K^m: a coarse row couples the nodes within `coupling_reach` cells, at most all of
-        the level's (dense when the level is built exact)."""
-        radius = self.dense_estimate(n0, n_m, dim)
-        if radius < 0:
-            return float(n_m) * n_m
-        return float(n_m) * min(n_m, (2 * self.coupling_reach(radius) + 1) ** dim * dim)
+        return sizing.level_nonzeros(self, n0, nonzeros0, n_m, dim)
 
     def estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
-        """One sparse factorization per group of `group`^d level nodes (3/4 of them, and a share 1 - p/n0
-        on a body not much larger than a patch: the others reuse one), each of a patch of p = min(n0,
-        d (2^m (2 radius + group + 2))^d) DOFs: 7500 p^1.5 flops
-        (2D; 200 p^2 in 3D) with the correctors' solves, and its factor (12 B x fill 4 x the patch's
-        nonzeros) kept while the level is built (plate_distributed_2d, radius 4: 0.8 and 1.0 GB at its
-        levels 1 and 2, 10 and 17 s); P's rows and K^m's; the certificate's factorization of K_ff. A
-        search for a tolerance tries about two smaller radii first (1.5x). A level that `dense_anyway`
-        builds exact: the exact method's estimate."""
-        from peri_cg.coarsening.exact import Exact
-
-        radius = self.dense_estimate(n0, n_m, dim)
-        if radius < 0:
-            return Exact().estimate(n0, nonzeros0, n_m, dim)
-        per_row = max(nonzeros0 / max(n0, 1), 1.0)
-        group = self.group or max(1, radius // 2)
-        scale = max(n0 / max(n_m, 1), 1.0) ** (1.0 / dim)  # 2^m
-        reach = (scale * (2 * radius + group + 2)) ** dim * dim
-        patch = min(float(n0), reach)
-        # patches as large as the body repeat (the same node set: one factorization reused)
-        factorizations = max(1.0, 0.75 * n_m / (dim * group**dim) * max(0.02, 1.0 - reach / n0))
-        flops = factorizations * (7500.0 * patch**1.5 if dim <= 2 else 200.0 * patch**2)
-        searched = 1.0 if self.radius is not None else 1.5
-        nonzeros_P = n0 * min(n_m, (2 * (radius + group) + 3) ** dim * dim)
-        memory = (factorizations * 12.0 * 4.0 * patch * per_row
-                  + 12.0 * (2 * nonzeros_P + self.nonzeros_estimate(n0, nonzeros0, n_m, dim)))
-        return {"bytes": memory, "flops": searched * flops + 2500.0 * n0**1.5 + 4.0 * nonzeros_P * per_row}
+        """Its patches' factors and work, P and K^m; the exact estimate for a level built exact (coarsening/sizing.py)."""
+        return sizing.build(self, n0, nonzeros0, n_m, dim)
 
     def solve_estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
-        """A sparse level: MUMPS fill and work as for level 0 with the level's rows
-        (`nonzeros_estimate`); dense (LAPACK) when the level is built exact."""
-        if self.dense_estimate(n0, n_m, dim) < 0:
-            from peri_cg.coarsening.exact import Exact
-
-            return Exact().solve_estimate(n0, nonzeros0, n_m, dim)
-        nonzeros = self.nonzeros_estimate(n0, nonzeros0, n_m, dim)
-        fill = 8.0 if dim <= 2 else 40.0
-        return {"bytes": 12.0 * nonzeros * fill, "flops": 2500.0 * (nonzeros / max(nonzeros0 / n0, 1.0)) ** (
-            1.5 if dim <= 2 else 2.0)}
+        return sizing.solve(self, n0, nonzeros0, n_m, dim)
 
     def work_error_bound(self, hierarchy, m: int, u: np.ndarray) -> float:
         """u^T (K^m - K*) u = (D u)^T K_ff (D u) = ||K_ff^-1/2 R u||^2 <= ||R u||^2 / lambda_min(K_ff):
