@@ -93,21 +93,25 @@ def judge_difference(context: Context, r, worst: float) -> None:
     if not np.isfinite(estimate):
         context.notes.append(f"level {r.level}: an approximation ({context.hierarchy.method.describe()}) without an "
                              f"error estimate; it differs from level 0 by {worst:.2e}")
-    elif r.rel_end_force_diff > estimate and getattr(context.hierarchy.method, "ESTIMATE", None):
+    # Above its estimate and above the round-off an exact level is allowed (an estimate at round-off,
+    # 2e-14, against a measured 9e-14 is not a failed bound).
+    elif r.rel_end_force_diff > max(estimate, plan.tolerance) and getattr(context.hierarchy.method, "ESTIMATE", None):
         method = context.hierarchy.method
         context.warn(f"level {r.level}: its end force differs from level 0 by {r.rel_end_force_diff:.2e}, above the "
                      f"estimate {estimate:.2e} of {method.describe()} ({method.ESTIMATE}): the approximation of the "
                      f"{method.name} method, not round-off; a smaller coarsening.tolerance reduces it")
-    elif r.rel_end_force_diff > estimate:
+    elif r.rel_end_force_diff > max(estimate, plan.tolerance):
         context.warn(f"level {r.level}: its end force differs from level 0 by {r.rel_end_force_diff:.2e}, above the "
                      f"estimated approximation error {estimate:.2e} of its method "
                      f"({context.hierarchy.method.describe()}): the bound failed; please report this scene")
     elif worst > plan.tolerance:
         which = ("end force" if r.rel_end_force_diff >= r.max_rel_displacement_diff
                  else "displacements (the approximate transfer)")
+        within = (f"the estimated approximation error {estimate:.2e}" if r.rel_end_force_diff <= estimate
+                  else f"the invariance tolerance {plan.tolerance:.0e}")
         context.notes.append(f"level {r.level}: differs from level 0 by {worst:.2e} in its {which}: the approximation "
-                             f"of {context.hierarchy.method.describe()}, not round-off; its end force is within the "
-                             f"estimated approximation error {estimate:.2e}")
+                             f"of {context.hierarchy.method.describe()}, not round-off; its end force is within "
+                             f"{within}")
 
 
 # An InputError of a solve: e.g. a piece that no displacement condition holds.
