@@ -78,14 +78,14 @@ def small_bar(**dynamics) -> dict:
     ({"mass": "consistent"}, "dynamics.mass"),
     ({"integrator": "crank_nicolson"}, "dynamics.integrator"),
     ({"model": [{"approximation": "craig_bampton"}]}, "dynamics.model[0].parameter"),
-    ({"model": [{"approximation": "sharp_cut", "parameter": 0.1}]}, "dynamics.model[0]"),
+    ({"model": [{"approximation": "sharp_cut", "parameter": 6}]}, "dynamics.model[0]"),
 ])
 def test_a_bad_dynamics_section_names_its_field(tmp_path, change, field):
     with pytest.raises(SceneError) as error:
         pipeline.run(scene.parse(small_bar(**change), "small.toml"), str(tmp_path))
     assert f"small.toml: {field}" in str(error.value)
     if "sharp_cut" in str(change):
-        assert "'sharp_cut' with parameter 0.1" in str(error.value) and "not passive" in str(error.value)
+        assert "'sharp_cut' with parameter 6" in str(error.value) and "not passive" in str(error.value)
 
 
 def test_a_prescribed_displacement_drives_level_0_and_the_exact_model(tmp_path):

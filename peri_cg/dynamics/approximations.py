@@ -108,20 +108,25 @@ def craig_bampton(s: kr.Split, parameter: int, by: str = "lowest", spectrum=None
 
 
 def _m_orthonormal(X: np.ndarray, M: np.ndarray, against: np.ndarray, tol: float = 1e-10) -> np.ndarray:
-    """Columns of X made M-orthonormal to `against` and to each other (twice), rank-revealing."""
+    """Columns of X made M-orthonormal to `against` and to each other (twice), rank-revealing: a
+    direction is kept when its part outside `against` exceeds `tol` times the M-norm of X before the
+    projection (so what remains of a block already in the span, round-off, is dropped)."""
+    scale = np.sqrt(M)[:, None]
+    size = np.linalg.norm(scale * X, 2) if X.size else 0.0
     for _ in range(2):
         if against.shape[1]:
             X = X - against @ (against.T @ (M[:, None] * X))
-    scale = np.sqrt(M)[:, None]
     U, sigma, _ = la.svd(scale * X, full_matrices=False)
-    keep = sigma > tol * max(sigma[0], np.finfo(float).tiny) if len(sigma) else []
-    return U[:, keep] / scale
+    keep = sigma > tol * max(size, np.finfo(float).tiny) if len(sigma) else []
+    return U[:, keep][:, :max(0, len(M) - against.shape[1])] / scale
 
 
 def krylov_basis(solve, M: np.ndarray, start: np.ndarray, k: int) -> np.ndarray:
-    """An M-orthonormal basis of span{A X, A^2 X, ...}, A = solve(M .), X = `start`: k columns at most."""
+    """An M-orthonormal basis of span{A X, A^2 X, ...}, A = solve(M .), X = `start`: k columns at most
+    (and never more than the dimension)."""
     basis = np.zeros((len(M), 0))
     block = solve(M[:, None] * start)
+    k = min(k, len(M))
     while basis.shape[1] < k:
         block = _m_orthonormal(block, M, basis)
         if block.shape[1] == 0:
@@ -148,9 +153,16 @@ def block_krylov(s: kr.Split, parameter: int, start: str = "coarse", load: np.nd
     return from_modal(kr.ModalModel(s, Q @ Y, omega2, name=f"block krylov {start}"), parameter)
 
 
+def positive_time(name: str, parameter) -> float:
+    if isinstance(parameter, bool) or not isinstance(parameter, (int, float)) or not 0 < parameter < np.inf:
+        raise InputError(f"{name}: the parameter is a time and must be positive, got {parameter!r}")
+    return float(parameter)
+
+
 def damped_bath(s: kr.Split, parameter: float, spectrum=None, **_) -> Coarse:
+    tau = positive_time("damped_bath", parameter)
     omega2, Phi = kr.modes(s) if spectrum is None else spectrum
-    model = kr.ModalModel(s, Phi, omega2, np.full(len(omega2), 1.0 / parameter), name="exponential window")
+    model = kr.ModalModel(s, Phi, omega2, np.full(len(omega2), 1.0 / tau), name="exponential window")
     return from_modal(model, parameter)
 
 
@@ -162,19 +174,29 @@ WINDOWS = {
 }
 
 
-def window(s: kr.Split, parameter: float, dt: float, kind: str = "gaussian", spectrum=None, **_) -> Coarse:
-    """The velocity kernel under the window `kind` of width `parameter` (time units)."""
-    shape, support = WINDOWS[kind]
-    steps = max(1, int(np.ceil(support(parameter) / dt)))
+def window_lags(parameter: float, dt: float, kind: str = "gaussian", horizon: int | None = None) -> int:
+    """The lags the window `kind` of width `parameter` keeps at step dt: its support over dt, and no
+    more than `horizon` (the steps of the longest run of the model: later lags are never used)."""
+    lags = max(1, int(min(np.ceil(WINDOWS[kind][1](positive_time(f"{kind} window", parameter)) / dt), 2**62)))
+    return lags if horizon is None else min(lags, max(1, int(horizon)))
+
+
+def window(s: kr.Split, parameter: float, dt: float, kind: str = "gaussian", spectrum=None,
+           horizon: int | None = None, lags: int | None = None, **_) -> Coarse:
+    """The velocity kernel under the window `kind` of width `parameter` (time units), on at most
+    `horizon` lags (`window_lags`); `lags` sets their number instead (the sharp cut of a scene)."""
+    shape, _ = WINDOWS[kind]
+    steps = window_lags(parameter, dt, kind, horizon) if lags is None else int(lags)
     omega2, Phi = kr.modes(s) if spectrum is None else spectrum
     kappa = kr.velocity_kernel(s, dt, steps, omega2, Phi)
     weights = shape((np.arange(1, steps + 1) - 0.5) * dt, parameter)
     return from_memory(s, f"{kind} window", parameter, kappa * weights[:, None, None])
 
 
-def sharp_cut(s: kr.Split, parameter: float, dt: float, spectrum=None, **_) -> Coarse:
-    """Not passive: the documented failing case."""
-    return window(s, parameter, dt, "sharp", spectrum)
+def sharp_cut(s: kr.Split, parameter: float, dt: float, spectrum=None, lags: int | None = None, **_) -> Coarse:
+    """Not passive: the documented failing case. `parameter` the cut in time units, or `lags` the
+    number of lags kept (a scene's knob: app/stages/dynamics.py passes parameter = lags * dt)."""
+    return window(s, parameter, dt, "sharp", spectrum, lags=lags)
 
 
 def matrix_pencil(y: np.ndarray, rank: int) -> np.ndarray:
@@ -219,15 +241,29 @@ class ExponentialMemory:
 def exponential_sum(s: kr.Split, parameter: int, dt: float, fit_steps: int, spectrum=None, **_) -> Coarse:
     """`parameter` shared poles fitted to kappa_1..kappa_fit_steps (see the module docstring)."""
     omega2, Phi = kr.modes(s) if spectrum is None else spectrum
+    if isinstance(parameter, bool) or not isinstance(parameter, (int, np.integer)) or not 1 <= parameter <= \
+            max_poles(len(s.floating), fit_steps):
+        raise InputError(f"exponential_sum: the number of poles must be an integer from 1 to "
+                         f"{max_poles(len(s.floating), fit_steps)} (the floating DOFs, and a quarter of the "
+                         f"{fit_steps} fitted steps), got {parameter!r}")
     kappa = kr.velocity_kernel(s, dt, fit_steps, omega2, Phi)
     z = matrix_pencil(np.trace(kappa, axis1=1, axis2=2), 2 * parameter)
     z = z[(z.imag >= 0) & (np.abs(np.angle(z)) < 0.99 * np.pi) & (np.abs(z) > 1e-3)]
+    if not len(z):
+        raise InputError(f"exponential_sum with {parameter} poles: no pole of the fit lies inside the unit "
+                         f"disc (the kernel's trace is too short or too flat to fit); use more poles or more steps")
     z = np.minimum(np.abs(z), 1.0) * np.exp(1j * np.angle(z))
     theta = np.arccos(1.0 - 0.5 * dt * dt * omega2)
     owner = np.argmin(np.abs(theta[:, None] - np.angle(z)[None, :]), axis=1)
     B = kr.coupling(s, Phi)
     residues = np.array([(B[owner == p] / omega2[owner == p, None]).T @ B[owner == p] for p in range(len(z))])
     return from_memory(s, "exponential sum", parameter, memory=ExponentialMemory(z, residues))
+
+
+def max_poles(n_floating: int, fit_steps: int) -> int:
+    """The most poles an exponential sum fits: one per floating DOF, and 2 poles a rank of the
+    Hankel matrix of the fitted trace (fit_steps // 2 rows or columns at least)."""
+    return max(0, min(n_floating, (fit_steps // 2) // 2))
 
 
 APPROXIMATIONS: dict[str, Callable] = {
@@ -249,20 +285,24 @@ def make(name: str, s: kr.Split, parameter, **options) -> Coarse:
     return APPROXIMATIONS[name](s, parameter, **options)
 
 
-def free_energy(model: Coarse, dt: float, steps: int, u0: np.ndarray) -> np.ndarray:
+def free_energy(model: Coarse, dt: float, steps: int, u0: np.ndarray, integrator=None) -> np.ndarray:
     """Free vibration from the coarse displacement u0 (floating at static equilibrium, at rest):
-    the energy of the model's coordinates at every step (kinetic + strain, K^m for memory models)."""
+    the energy of the model's coordinates at every step (kinetic + strain, K^m for memory models),
+    integrated by `integrator` (central differences at dt by default: the one a run uses)."""
     y0 = np.zeros(model.system.n)
     y0[:len(u0)] = u0
-    history = CentralDifference(dt).run(model.system, no_load(model.system.n), steps, Initial(y0))
+    integrator = CentralDifference(dt) if integrator is None else integrator
+    history = integrator.run(model.system, no_load(model.system.n), steps, Initial(y0))
     return history.energy["kinetic"] + history.energy["strain"]
 
 
-def check_passive(model: Coarse, dt: float, steps: int, u0: np.ndarray, growth: float = 1.05) -> float:
+def check_passive(model: Coarse, dt: float, steps: int, u0: np.ndarray, growth: float = 1.05,
+                  integrator=None) -> float:
     """The ratio of the largest energy in the last quarter of a free vibration to that of the first
-    quarter; `NotPassive` naming the model and its knob above `growth`."""
+    quarter; `NotPassive` naming the model and its knob above `growth`. `integrator`: the run's (its
+    stability rule applies: Newmark's average acceleration takes any dt)."""
     with np.errstate(over="ignore", invalid="ignore"):  # an unstable model overflows: that is the finding
-        energy = free_energy(model, dt, steps, u0)
+        energy = free_energy(model, dt, steps, u0, integrator)
     quarter = max(1, steps // 4)
     ratio = float(np.max(energy[-quarter:]) / np.max(energy[:quarter]))
     if not np.isfinite(ratio) or ratio > growth:

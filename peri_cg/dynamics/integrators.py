@@ -8,8 +8,10 @@ Second order, M u'' + C u' + K u = f:
         dt < 2 / omega_max; a larger dt raises `StepTooLarge` naming the system and the limit.
         Exactly conserved for C = 0, F = 0:  H_{n+1/2} = 1/2 d^T M d / dt^2 + 1/2 u_{n+1}^T K u_n,  d = u_{n+1} - u_n;
         H_{n+1/2} - H_{n-1/2} = (f_n - F_n)^T (u_{n+1} - u_{n-1}) / 2 - (u_{n+1} - u_{n-1})^T C (u_{n+1} - u_{n-1}) / (4 dt).
-    Newmark average acceleration (beta = 1/4, gamma = 1/2): unconditionally stable; for C = 0
-        1/2 v^T M v + 1/2 u^T K u changes by exactly the work (f_n + f_{n+1})^T (u_{n+1} - u_n) / 2.
+    Newmark average acceleration (beta = 1/4, gamma = 1/2): unconditionally stable;
+        1/2 v^T M v + 1/2 u^T K u changes by exactly the work (f_n + f_{n+1})^T (u_{n+1} - u_n) / 2 less the
+        dissipated dt v-bar^T C v-bar, v-bar = (v_n + v_{n+1}) / 2. A memory term (`LinearSystem.memory`, a
+        kernel of central differences) is refused: it would be left out.
 
 First order, M u' + K u = f (theta scheme, u-bar = theta u_{n+1} + (1 - theta) u_n):
 
@@ -133,6 +135,9 @@ class Newmark:
 
     def run(self, system: LinearSystem, load: Load, steps: int, initial: Initial = Initial(),
             energies: bool = True) -> History:
+        if getattr(system, "memory", None) is not None:
+            raise InputError(f"Newmark cannot run {system.label}: its memory term is a kernel of central "
+                             f"differences; use integrator 'central_difference'")
         dt, b, g, K = self.dt, self.beta, self.gamma, system.K
         M = sp.diags(system.M) if system.lumped else system.mass_matrix()
         C = 0.0 if system.C is None else system.C
@@ -141,20 +146,26 @@ class Newmark:
         f = load(0.0)
         a = lu_solver(M)(f - K @ u - (C @ v if system.C is not None else 0.0))
         observed = [system.observe(u)]
-        e = {name: np.zeros(steps) for name in ("kinetic", "strain", "work")} if energies else {}
-        work = 0.0
+        names = ("kinetic", "strain", "work") + (("dissipated",) if system.C is not None else ())
+        e = {name: np.zeros(steps) for name in names} if energies else {}
+        work = dissipated = 0.0
         for n in range(steps):
             f_next = load((n + 1) * dt)
             u_pred = u + dt * v + (0.5 - b) * dt * dt * a
             v_pred = v + (1 - g) * dt * a
             a_next = solve(f_next - K @ u_pred - (C @ v_pred if system.C is not None else 0.0))
-            u_next, v = u_pred + b * dt * dt * a_next, v_pred + g * dt * a_next
+            v_next = v_pred + g * dt * a_next
+            u_next = u_pred + b * dt * dt * a_next
             if energies:
                 work += 0.5 * (f + f_next) @ (u_next - u)
-                e["kinetic"][n] = 0.5 * v @ (M @ v)
+                if system.C is not None:
+                    v_bar = 0.5 * (v + v_next)
+                    dissipated += dt * v_bar @ (C @ v_bar)
+                    e["dissipated"][n] = dissipated
+                e["kinetic"][n] = 0.5 * v_next @ (M @ v_next)
                 e["strain"][n] = 0.5 * u_next @ (K @ u_next)
                 e["work"][n] = work
-            u, a, f = u_next, a_next, f_next
+            u, v, a, f = u_next, v_next, a_next, f_next
             observed.append(system.observe(u))
         return History(dt * np.arange(steps + 1), np.array(observed), e)
 
@@ -174,6 +185,9 @@ class ThetaScheme:
     def run(self, system: LinearSystem, load: Load, steps: int, initial: Initial = Initial(),
             energies: bool = True) -> History:
         self.check(system)
+        if getattr(system, "memory", None) is not None or system.C is not None:
+            raise InputError(f"{type(self).__name__} cannot run {system.label}: its memory or damping belongs to "
+                             f"second-order (central difference) models")
         dt, th, K = self.dt, self.theta, system.K
         M = sp.diags(system.M) if system.lumped else system.mass_matrix()
         if th == 0.0 and system.lumped:

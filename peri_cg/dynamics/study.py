@@ -51,9 +51,11 @@ class Row:
 
 
 def trajectory_error(observed: np.ndarray, reference: np.ndarray, upto: int) -> float:
-    """max_{n < upto} ||observed_n - reference_n|| / max_{n < upto} ||reference_n||."""
+    """max_{n < upto} ||observed_n - reference_n|| / max_{n < upto} ||reference_n|| (NaN when the
+    reference is zero: the error is undefined, and the dynamics stage says why in report.json)."""
     diff = np.linalg.norm(observed[:upto] - reference[:upto], axis=1)
-    return float(diff.max() / np.linalg.norm(reference[:upto], axis=1).max())
+    scale = np.linalg.norm(reference[:upto], axis=1).max()
+    return float(diff.max() / scale) if scale > 0 else float("nan")
 
 
 def energy_loss(history: History) -> float:

@@ -1,13 +1,17 @@
 """Stage dynamics: level-0 dynamics of a scene and coarse dynamic models of it ([dynamics], issue 11).
 
-`read(scene, levels, outputs)` checks the section's values for make_plan (app/plan.py) and returns
-the plan's `dynamics` settings (None without the section). The stage builds the level-0 system on
+`read(scene, levels, outputs)` (app/stages/dynamics_checks.py) checks the section's values for
+make_plan (app/plan.py) and returns the plan's `dynamics` settings (None without the section); what
+needs the step or the level is checked here again once they are known. The stage builds the level-0 system on
 the free DOFs (the [[boundary]] displacement DOFs held at zero, the [[dynamics.prescribed]] DOFs
 moving as prescribed), its loads, and runs level 0 (the reference) and every [[dynamics.model]] on
 each of its levels through peri_cg.dynamics.study.Runner, with the same integrator and step. Each
-coarse model is checked: its energy balance (central differences, Crank-Nicolson) and, for second
-order, a free vibration (approximations.check_passive) must not grow; a growing energy is an error
-naming the model, its approximation and knob. Files: app/stages/dynamics_files.py.
+run is checked: its energy balance holds to round-off (central differences, Newmark, Crank-Nicolson:
+else an error naming the model, its approximation and knob) or within DRIFT_WARN (the Euler schemes:
+else a warning with the number), and for second order each coarse model's free vibration, by the
+integrator that runs (approximations.check_passive), must not grow. A zero level-0 response and an
+'exact' model on a level that is not exact are warnings in report.json with their cause and number.
+Files: app/stages/dynamics_files.py.
 """
 from __future__ import annotations
 
@@ -16,194 +20,60 @@ import time
 
 import numpy as np
 
+from peri_cg.app.stages import dynamics_model
 from peri_cg.app.stages.base import Context, Remap, Stage
+from peri_cg.app.stages.dynamics_checks import EXPLICIT, KNOBS, check_count, check_timed, step
+from peri_cg.app.stages.dynamics_checks import read  # noqa: F401  (make_plan's: app/plan.py)
 from peri_cg.app.stages.dynamics_files import level0_dofs, write_outputs
+from peri_cg.app.stages.dynamics_model import drivers, history_nodes, kept_nodes  # noqa: F401  (stages/model.py's)
 from peri_cg.errors import InputError
 
-FUNCTIONS = {"pulse": ("amplitude", "centre", "width"), "ramp": ("amplitude", "duration"),
-             "harmonic": ("amplitude", "frequency"), "tabulated": ("times", "values")}
-FIRST_ORDER = ("forward_euler", "backward_euler", "crank_nicolson")
-EXPLICIT = ("central_difference", "forward_euler")
-CONSERVATIVE = ("central_difference", "crank_nicolson")   # whose energy identity holds to round-off
+CONSERVATIVE = ("central_difference", "newmark", "crank_nicolson")   # whose energy identity holds to round-off
 SPECTRAL = ("exact", "craig_bampton", "damped_bath", "window", "exponential_sum", "sharp_cut")
-OPTIONS = {"by": "craig_bampton", "start": "block_krylov", "kind": "window"}
 DRIFT = 1e-8          # a conforming model's energy balance holds to round-off
-
-
-def read(scene, levels: int, outputs: dict) -> dict | None:
-    """The [dynamics] settings, checked against the scene (None when it has none)."""
-    table = scene.data.get("dynamics")
-    if table is None:
-        return None
-
-    def error(field, message):
-        return scene.error(f"dynamics.{field}", message)
-
-    integrator, law = table["integrator"], scene.section("material")[0]["law"]
-    if (integrator in FIRST_ORDER) != (law == "diffusion"):
-        fits = FIRST_ORDER if law == "diffusion" else ("central_difference", "newmark")
-        raise error("integrator", f"{integrator!r} is {'first' if integrator in FIRST_ORDER else 'second'} order "
-                                  f"in time, but the scene's law is {law!r}; use one of {list(fits)}")
-    if table.get("mass", "lumped") == "consistent":
-        raise error("mass", "a consistent mass is not supported: the coarse dynamic models need a lumped mass "
-                            "(M_cf = 0, docs/dynamics.md); use mass = 'lumped'")
-    if "dt" in table and "dt_fraction" in table:
-        raise error("dt", "give dt or dt_fraction, not both")
-    fraction = table.get("dt_fraction", None if "dt" in table else 0.5)
-    for key, value in (("dt", table.get("dt")), ("dt_fraction", fraction), ("end_time", table.get("end_time")),
-                       ("steps", table.get("steps")), ("output_every", table.get("output_every")),
-                       ("short_window", table.get("short_window"))):
-        if value is not None and not value > 0:
-            raise error(key, f"must be positive, got {value}")
-    if fraction is not None and integrator in EXPLICIT and fraction >= 1:
-        raise error("dt_fraction", f"{fraction} is beyond the stability limit of the explicit {integrator} "
-                                   f"(dt < 1 x the limit of level 0); use dt_fraction < 1, e.g. 0.5")
-    if ("steps" in table) == ("end_time" in table):
-        raise error("steps", "give exactly one of steps or end_time")
-    for kind in ("load", "prescribed"):
-        for j, entry in enumerate(table.get(kind, [])):
-            missing = [key for key in FUNCTIONS[entry["function"]] if key not in entry]
-            if missing:
-                raise error(f"{kind}[{j}]", f"a {entry['function']} needs {missing}")
-            if entry["function"] == "tabulated" and (len(entry["times"]) != len(entry["values"]) or
-                                                     not entry["times"] or np.any(np.diff(entry["times"]) <= 0)):
-                raise error(f"{kind}[{j}].times", "needs increasing times, as many as values")
-    if not table.get("load") and not table.get("prescribed"):
-        raise error("load", "nothing drives the run; add a [[dynamics.load]] or [[dynamics.prescribed]]")
-    models = []
-    for j, entry in enumerate(table.get("model", [])):
-        name = entry["approximation"]
-        if name not in ("exact", "guyan", "lumped_static") and "parameter" not in entry:
-            raise error(f"model[{j}].parameter", f"approximation {name!r} needs its knob: parameter = ...")
-        for key, owner in OPTIONS.items():
-            if key in entry and name != owner:
-                raise error(f"model[{j}].{key}", f"is an option of {owner!r} only; remove it")
-        chosen = entry.get("levels", list(range(1, levels + 1)))
-        if not chosen:
-            raise error(f"model[{j}].levels", "no coarse level: set coarsening.levels >= 1")
-        for i, m in enumerate(chosen):
-            if not isinstance(m, int) or isinstance(m, bool) or not 1 <= m <= levels:
-                raise error(f"model[{j}].levels[{i}]", f"must be a coarse level 1..{levels}, got {m!r}")
-        options = {key: entry[key] for key in OPTIONS if key in entry}
-        models.append(dict(index=j, approximation=name, parameter=entry.get("parameter", "-"),
-                           levels=sorted(set(chosen)), options=options))
-    if not table.get("reference", True):
-        raise error("reference", "level 0 is the reference the coarse models are measured against; "
-                                 "set reference = true")
-    return dict(table, dt_fraction=fraction, models=models, first_order=integrator in FIRST_ORDER,
-                error_vs_runtime=bool(outputs.get("error_vs_runtime", False)))
-
-
-# --- the model: driven regions, history nodes, loads --------------------------------------------
-
-def drivers(scene, model) -> list[tuple[str, int, dict, np.ndarray]]:
-    """(kind, index, entry, level-0 nodes) of every [[dynamics.load]] and [[dynamics.prescribed]]."""
-    from peri_cg.app.build import resolve_region
-
-    table, out = scene.data["dynamics"], []
-    for kind in ("load", "prescribed"):
-        for j, entry in enumerate(table.get(kind, [])):
-            field = f"dynamics.{kind}[{j}]"
-            nodes = resolve_region(scene, f"{field}.region", entry["region"], model.body, model.regions, model.tags)
-            if len(entry["direction"]) != model.dof or not all(isinstance(v, (int, float)) for v in entry["direction"]):
-                raise scene.error(f"{field}.direction", f"needs {model.dof} numbers, got {entry['direction']!r}")
-            out.append((kind, j, entry, nodes))
-    return out
-
-
-def history_nodes(scene, model) -> np.ndarray:
-    """Nodes nearest dynamics.history_nodes (default: the centroid of the first driven region, the body's centre)."""
-    from peri_cg.model.body import nearest_node
-
-    points = scene.data["dynamics"].get("history_nodes")
-    if points is None:
-        first = drivers(scene, model)[0][3]
-        points = [model.body.points[first].mean(axis=0).tolist(), model.body.points.mean(axis=0).tolist()]
-    out = []
-    for j, x in enumerate(points):
-        x = np.asarray(x, dtype=float) if isinstance(x, list) else np.full(1, np.nan)
-        if x.shape != (model.body.dim,) or not np.isfinite(x).all():
-            raise scene.error(f"dynamics.history_nodes[{j}]", f"needs {model.body.dim} coordinates")
-        out.append(nearest_node(model.body.points, x))
-    return np.unique(out)
-
-
-def kept_nodes(scene, plan, model) -> list[np.ndarray]:
-    """What every level keeps for the dynamics: driven regions and history nodes (stages/model.py keep_nodes)."""
-    return [nodes for *_, nodes in drivers(scene, model)] + [history_nodes(scene, model)]
-
-
-def time_function(entry: dict):
-    from peri_cg.dynamics import loads as ld
-
-    a = float(entry.get("amplitude", 1.0))
-    return {"pulse": lambda: ld.Pulse(a, entry["centre"], entry["width"]),
-            "ramp": lambda: ld.Ramp(a, entry["duration"]),
-            "harmonic": lambda: ld.Harmonic(a, entry["frequency"], entry.get("phase", 0.0)),
-            "tabulated": lambda: ld.Tabulated(tuple(entry["times"]), tuple(a * np.asarray(entry["values"], float)))
-            }[entry["function"]]()
+DRIFT_WARN = 1e-2     # a dissipative scheme's (Euler) balance: off by more is a warning with its number
+ENERGY_RATIO = 1e3    # a coarse model storing more than this times level 0's energy grows: not passive
 
 
 def level0_system(context: Context):
-    """(system on the free DOFs, free DOFs, load on them): loads spread over their region by level-0
-    volume (amplitude = total force), prescribed displacements u = direction g(t) as the load -K_fp u_p."""
-    import scipy.sparse as sp
-
-    from peri_cg.dynamics import loads as ld
-    from peri_cg.dynamics.systems import free_system
-
-    model, hierarchy, dof = context.model, context.hierarchy, context.model.dof
-    level0 = hierarchy[0]
-    K0 = sp.csr_matrix(level0.K)
-    fixed = model.problem.constraints(level0)[0] if model.problem.conditions else np.zeros(0, int)
-    driven = drivers(context.scene, model)
-    prescribed = [(dof * nodes[:, None] + np.arange(dof)).ravel() for kind, _, _, nodes in driven
-                  if kind == "prescribed"]
-    constrained = np.unique(np.concatenate([fixed] + prescribed)).astype(int)
-    system, free = free_system(K0, np.repeat(hierarchy.nodal_mass(0), dof), constrained)
-    columns, functions = [], []
-    for kind, _, entry, nodes in driven:
-        shape = np.zeros((model.body.n_nodes, dof))
-        direction = np.asarray(entry["direction"], float)
-        if kind == "load":
-            volumes = model.body.volumes[nodes]
-            shape[nodes] = (volumes / volumes.sum())[:, None] * direction
-            columns.append(shape.ravel()[free])
-        else:
-            shape[nodes] = direction
-            dofs = (dof * nodes[:, None] + np.arange(dof)).ravel()
-            columns.append(ld.prescribed_load(K0, free, dofs, shape.ravel()[dofs], lambda t: 1.0).pattern)
-        functions.append(time_function(entry))
-    if len(columns) == 1:
-        return system, free, ld.Load(columns[0], functions[0])
-    return system, free, ld.Load(np.stack(columns, axis=1), lambda t: np.array([g(t) for g in functions]))
+    """The level-0 system, free DOFs and load of the run (dynamics_model.level0_system) on the hierarchy's K^0."""
+    hierarchy = context.hierarchy
+    return dynamics_model.level0_system(context.scene, context.model, hierarchy[0].K, hierarchy.nodal_mass(0))
 
 
 # --- the run ------------------------------------------------------------------------------------
 
+def field_error(context: Context):
+    return lambda field, message: context.scene.error(f"dynamics.{field}", message)
+
+
 def step_and_count(context: Context, system) -> tuple[float, int, int, float, str]:
-    """(dt, steps, short-window steps, the level-0 limit, its name), dt checked against the limit."""
+    """(dt, steps, short-window steps, the level-0 limit, its name), checked (dynamics_checks.check_timed):
+    the limit is the one `check_counts` computed before the run, when it needed it."""
     settings = context.plan.dynamics
-    first = settings["first_order"]
-    limit = system.first_order_limit() if first else system.critical_step()
-    rule = "forward Euler 2/lambda_max(M^-1 K)" if first else "central differences 2/omega_max"
-    dt = settings["dt"] if settings.get("dt") is not None else settings["dt_fraction"] * limit
-    if settings["integrator"] in EXPLICIT and dt >= limit:
-        raise context.scene.error("dynamics.dt", f"{dt:.6g} exceeds the stability limit {rule} = {limit:.6g} of "
-                                                 f"level 0 for {settings['integrator']}; use dt < {limit:.6g} "
-                                                 f"or dt_fraction = 0.5")
-    steps = settings.get("steps") or int(math.ceil(settings["end_time"] / dt - 1e-9))
+    if "level0_limit" not in settings:
+        settings["level0_limit"] = dynamics_model.limit(system, settings["first_order"])
+    limit, rule = settings["level0_limit"]
+    dt = step(settings, limit)
+    steps = check_timed(field_error(context), settings, dt, limit, rule)
     short = settings.get("short_window")
     short = min(steps, int(math.ceil(short / dt))) if short else max(1, steps // 4)
     return dt, steps, short, limit, rule
 
 
-def builder(s, m: int, spec: dict, dt: float, steps: int, load, spectra: dict, hierarchy, free):
-    """(build() of the model, extra set-up seconds): the eigenpairs are computed once per level."""
+# The name of a model in the rows, where the library's differs from the scene's (issue 22 section 7).
+LABELS = {"damped_bath": "damped bath", "sharp_cut": "sharp cut"}
+
+
+def builder(error, s, m: int, spec: dict, dt: float, steps: int, load, spectra: dict, hierarchy, free):
+    """(build() of the model, extra set-up seconds): the eigenpairs are computed once per level.
+    The knob is checked against the level (its floating DOFs) and the step first."""
     from peri_cg.dynamics import approximations as ap
     from peri_cg.dynamics import kernels as kr
 
     name, parameter, options = spec["approximation"], spec["parameter"], dict(spec["options"])
+    if KNOBS.get(name, ("",))[0] == "count":  # as check_counts did, now on the split itself
+        check_count(error, spec, m, len(s.floating))
     extra = 0.0
     if name in SPECTRAL:
         if s.label not in spectra:
@@ -212,15 +82,27 @@ def builder(s, m: int, spec: dict, dt: float, steps: int, load, spectra: dict, h
         (omega2, Phi), extra = spectra[s.label]
         options["spectrum"] = (omega2, Phi)
     if name == "exact":
-        return (lambda: ap.from_modal(kr.ModalModel(s, Phi, omega2, name="exact markovian"), "-")), extra
+        label = "exact markovian" if exact_level(hierarchy, m) else f"markovian on a {hierarchy.method.name} level"
+        return (lambda: ap.from_modal(kr.ModalModel(s, Phi, omega2, name=label), "-")), extra
     if name == "lumped_static":
         parameter = retained_masses(hierarchy, m, free)
     if name == "block_krylov" and options.get("start") == "load":
         options["load"] = load.pattern
-    if name in ("craig_bampton", "block_krylov"):
-        parameter = int(parameter)
-    options.update(dt=dt, fit_steps=steps)
-    return (lambda: ap.make(name, s, parameter, **options)), extra
+    if name == "sharp_cut":
+        options["lags"], parameter = parameter, parameter * dt
+    options.update(dt=dt, fit_steps=steps, horizon=max(steps, spec.get("passivity_steps", 0)))
+
+    def build():
+        coarse = ap.make(name, s, parameter, **options)
+        if name in LABELS:
+            coarse.name, coarse.parameter = LABELS[name], spec["parameter"]
+        return coarse
+    return build, extra
+
+
+def exact_level(hierarchy, m: int) -> bool:
+    """Level m's K^m is the Schur complement (to round-off): the exact method's."""
+    return hierarchy.method.name == "exact"
 
 
 def retained_masses(hierarchy, m: int, free: np.ndarray) -> np.ndarray:
@@ -229,24 +111,69 @@ def retained_masses(hierarchy, m: int, free: np.ndarray) -> np.ndarray:
     return np.repeat(hierarchy.nodal_mass(m), level.dof)[np.isin(level0_dofs(level), free)]
 
 
-def check_model(context: Context, spec: dict, row, coarse, dt: float, u0: np.ndarray) -> None:
-    """A growing energy is an error naming the model, its approximation and its knob."""
+def check_model(context: Context, spec: dict, row, coarse, integrator, history, scale: dict) -> None:
+    """A growing energy is an error naming the model, its approximation and its knob: its balance
+    (`check_energy`) and, for second order, a free vibration from its loudest state, by the run's integrator."""
     from peri_cg.dynamics.approximations import NotPassive, check_passive
 
     settings = context.plan.dynamics
     field = f"dynamics.model[{spec['index']}]"
     what = f"approximation {spec['approximation']!r} with parameter {spec['parameter']!r} on level {row.level}"
     fix = "; choose another knob or a passive approximation (docs/dynamics.md section 4)"
-    drift = row.energy_drift
-    if not np.isfinite(drift) or (settings["integrator"] in CONSERVATIVE and drift > DRIFT):
-        raise context.scene.error(field, f"{what}: the energy balance drifted by {drift:.3g} of the stored energy "
-                                         f"(the model's energy grows: not passive){fix}")
+    check_energy(context, field, what, row, history, fix, scale)
+    u0 = history.observed[np.argmax(np.linalg.norm(history.observed, axis=1))]
     steps = settings.get("passivity_steps", 2000)
     if not settings["first_order"] and steps and np.any(u0):
         try:
-            check_passive(coarse, dt, steps, u0)
+            check_passive(coarse, integrator.dt, steps, u0, integrator=integrator)
         except NotPassive as error:
             raise context.scene.error(field, f"{what}: {error}{fix}") from None
+
+
+def stored_peak(history) -> float:
+    e = history.energy
+    stored = e["kinetic"] + e["strain"] if "kinetic" in e else e["stored"]
+    return float(np.max(np.abs(stored))) if len(stored) else 0.0
+
+
+def check_energy(context: Context, field: str, what: str, row, history, fix: str, scale: dict) -> None:
+    """The run's energy: its balance within round-off for the conservative integrators (DRIFT, times
+    1e-6 (dt / limit)^2 beyond 1000 limits: the round-off of M + dt^2 K / 4; else an error), within
+    DRIFT_WARN for the dissipative Euler schemes (else a warning with its number), never non-finite;
+    and a coarse model's peak stored energy at most ENERGY_RATIO times level 0's (`scale["peak0"]`)."""
+    integrator = context.plan.dynamics["integrator"]
+    drift = row.energy_drift
+    tolerance = DRIFT * max(1.0, 1e-6 * scale["ratio"] ** 2)
+    if not np.isfinite(drift) or (integrator in CONSERVATIVE and drift > tolerance):
+        raise context.scene.error(field, f"{what}: the energy balance drifted by {drift:.3g} of the stored energy "
+                                         f"(the model's energy grows: not passive){fix}")
+    peak, peak0 = stored_peak(history), scale.get("peak0")
+    if peak0 and not peak <= ENERGY_RATIO * peak0:
+        raise context.scene.error(field, f"{what}: its stored energy peaked at {peak / peak0:.3g} x level 0's (more "
+                                         f"than {ENERGY_RATIO:.0e} x: its response grows without bound, not "
+                                         f"passive){fix}")
+    if drift > DRIFT_WARN:
+        context.warn(f"{field}: {what}: the energy balance of {integrator} drifted by {drift:.3g} of the stored "
+                     f"energy (the scheme's own numerical dissipation); a smaller dt (dt_fraction) reduces it")
+
+
+def zero_response(context: Context, free: np.ndarray) -> str:
+    """Why level 0 does not move (None when it does): every driver's amplitude, direction or values
+    zero, or its region held by displacement conditions."""
+    causes = []
+    for kind, j, entry, nodes in drivers(context.scene, context.model):
+        field, dof = f"dynamics.{kind}[{j}]", context.model.dof
+        values = entry.get("values", [1.0]) if entry["function"] == "tabulated" else [1.0]
+        if entry.get("amplitude", 1.0) == 0 or not any(values):
+            causes.append(f"{field}.amplitude (or values) is 0")
+        elif not any(entry["direction"]):
+            causes.append(f"{field}.direction is zero")
+        elif kind == "load" and not np.isin((dof * nodes[:, None] + np.arange(dof)).ravel(), free).any():
+            causes.append(f"{field}.region: every DOF of its {len(nodes)} nodes is held by a [[boundary]] "
+                          f"displacement (a load on a clamped region does no work)")
+        else:
+            causes.append(f"{field}: it does not reach the free DOFs")
+    return "; ".join(causes)
 
 
 def run_dynamics(context: Context) -> None:
@@ -261,7 +188,14 @@ def run_dynamics(context: Context) -> None:
     integrator = integrators.make(settings["integrator"], dt)
     runner = Runner(integrator, load, steps, short, level=0)
     rows = [runner.level0(system, np.arange(system.n))]
+    scale = {"ratio": dt / limit}
+    check_energy(context, "dynamics", "level 0", rows[0], runner.last, "; check the units and dt", scale)
+    scale["peak0"] = stored_peak(runner.last)
     reference = runner.reference
+    if not np.any(reference.observed):
+        context.warn(f"{context.scene.source}: dynamics: the level-0 response is zero at every step, so every "
+                     f"model's error is undefined (null in the rows): {zero_response(context, free)}; "
+                     f"drive a free region with a non-zero load")
     series = [("level 0", 0, np.arange(system.n), runner.last)]
     spectra: dict = {}
     for m in sorted({m for spec in settings["models"] for m in spec["levels"]}):
@@ -269,18 +203,31 @@ def run_dynamics(context: Context) -> None:
         level_runner = Runner(integrator, load, steps, short, level=m,
                               reference=History(reference.times, reference.observed[:, s.coarse]))
         for spec in (spec for spec in settings["models"] if m in spec["levels"]):
-            build, extra = builder(s, m, spec, dt, steps, load, spectra, hierarchy, free)
+            spec = dict(spec, passivity_steps=settings.get("passivity_steps", 2000))
+            build, extra = builder(field_error(context), s, m, spec, dt, steps, load, spectra, hierarchy, free)
             built = []
             row = level_runner.coarse(lambda: built.append(build()) or built[-1], extra)
             history = level_runner.last
-            loudest = history.observed[np.argmax(np.linalg.norm(history.observed, axis=1))]
-            check_model(context, spec, row, built[-1], dt, loudest)
+            check_model(context, spec, row, built[-1], integrator, history, scale)
+            if spec["approximation"] == "exact" and not exact_level(hierarchy, m):
+                context.warn(approximate_exact(context, spec, m, row))
             rows.append(row)
             series.append((f"{row.method} ({row.parameter}) level {m}", m, s.coarse, history))
     context.dynamics = {"integrator": settings["integrator"], "dt": dt, "steps": steps, "end_time": steps * dt,
                         "short_window_steps": short, "limit": limit, "limit_rule": rule,
+                        "stable_at_any_step": settings["integrator"] not in EXPLICIT,
                         "free_dofs": int(system.n), "rows": [r.as_dict() for r in rows]}
     write_outputs(context, series, free, history_nodes(context.scene, context.model))
+
+
+def approximate_exact(context: Context, spec: dict, m: int, row) -> str:
+    """The warning of an 'exact' model on a level that is not: its static part is the level's K^m."""
+    hierarchy = context.hierarchy
+    bound = float(hierarchy[m].stats.get("error_bound", float("nan")) or 0.0)
+    return (f"{context.scene.source}: dynamics.model[{spec['index']}]: approximation 'exact' on level {m} is exact "
+            f"only for the exact method: this level's K^m is {hierarchy.method.name!r}'s, certified to a relative "
+            f"static error of {bound:.2e}, so the model (reported as {row.method!r}) is approximate (error_long "
+            f"{row.error_long:.2e}); use coarsening.method = 'exact' for an exact coarse model")
 
 
 DYNAMICS = Stage("dynamics", run_dynamics, wanted=lambda plan: getattr(plan, "dynamics", None) is not None,

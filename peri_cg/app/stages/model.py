@@ -66,7 +66,9 @@ def level_sizes(scene, plan, model: Model, labels: np.ndarray | None = None) -> 
     with remapped(scene, SELECTION_ERRORS):
         selected = level_nodes(model.body, plan.levels, keep_nodes(scene, plan, model), labels, model.dof,
                                plan.coarsening.floating)
-    return [len(nodes) for nodes, _ in selected]
+    from peri_cg.app.stages.dynamics_checks import check_counts  # [dynamics] counts vs floating blocks
+
+    return check_counts(scene, plan, model, [len(nodes) for nodes, _ in selected])
 
 
 def nodal_masses(model: Model) -> np.ndarray:
