@@ -341,6 +341,7 @@ def test_more_ranks_than_nodes_is_a_clear_error_on_the_distributed_route():
 
     data = base_scene()
     data["outputs"], data["coarsening"] = {"solve_levels": [0]}, {"levels": 0}
+    data["parallel"] = {"route": "distributed"}  # asked for: "auto" falls back instead (tests/test_user_view.py)
     scene = parsed(data)
     plan = make_plan(scene, ranks=200)
     context = Context(scene, plan, ManyRanks())
