@@ -477,3 +477,28 @@ def test_distributed_nonzeros_are_the_serial_count(PETSc):
         assert int(A.getInfo(PETSc.Mat.InfoType.GLOBAL_SUM)["nz_used"]) == K.nnz
     finally:
         A.destroy()
+
+
+def test_auto_falls_back_in_process():
+    """The stage itself (a fake communicator of 200 ranks on the 2-node bar): the replicated route,
+    the model rebuilt with its bonds, and the note; no error."""
+    from peri_cg.app import scene as scenes
+    from peri_cg.app.plan import make_plan
+    from peri_cg.app.stages import Context
+    from peri_cg.app.stages import distributed as route
+
+    class ManyRanks:
+        def getSize(self):
+            return 200
+
+        def getRank(self):
+            return 0
+
+    scene = scenes.parse(copy.deepcopy(TINY))
+    plan = make_plan(scene, ranks=200)
+    assert plan.route == "distributed"  # the plan cannot know the body's size: the model stage decides
+    context = Context(scene, plan, ManyRanks())
+    context.model = scenes.build(scene, bonds=False)
+    route.run_model(context)
+    assert plan.route == "replicated" and context.model.bonds is not None and context.n_bonds == 1
+    assert context.notes == [plan.route_note] and "200 ranks" in plan.route_note and "2 node(s)" in plan.route_note
