@@ -157,22 +157,23 @@ def check_energy(context: Context, field: str, what: str, row, history, fix: str
                      f"energy (the scheme's own numerical dissipation); a smaller dt (dt_fraction) reduces it")
 
 
-def zero_response(context: Context, free: np.ndarray) -> str:
-    """Why level 0 does not move (None when it does): every driver's amplitude, direction or values
-    zero, or its region held by displacement conditions."""
+def zero_response(context: Context, free: np.ndarray, times: np.ndarray) -> str:
+    """Why level 0 does not move: each driver's amplitude, direction or function zero over the run's
+    `times`, or its region held by displacement conditions."""
     causes = []
     for kind, j, entry, nodes in drivers(context.scene, context.model):
         field, dof = f"dynamics.{kind}[{j}]", context.model.dof
-        values = entry.get("values", [1.0]) if entry["function"] == "tabulated" else [1.0]
-        if entry.get("amplitude", 1.0) == 0 or not any(values):
-            causes.append(f"{field}.amplitude (or values) is 0")
+        if entry.get("amplitude", 1.0) == 0:
+            causes.append(f"{field}.amplitude is 0")
         elif not any(entry["direction"]):
             causes.append(f"{field}.direction is zero")
         elif kind == "load" and not np.isin((dof * nodes[:, None] + np.arange(dof)).ravel(), free).any():
             causes.append(f"{field}.region: every DOF of its {len(nodes)} nodes is held by a [[boundary]] "
                           f"displacement (a load on a clamped region does no work)")
+        elif not np.any([dynamics_model.time_function(entry)(t) for t in times]):
+            causes.append(f"{field}.function: the {entry['function']} is zero at every step of the run")
         else:
-            causes.append(f"{field}: it does not reach the free DOFs")
+            causes.append(f"{field}: its forces cancel on the free DOFs")
     return "; ".join(causes)
 
 
@@ -193,9 +194,10 @@ def run_dynamics(context: Context) -> None:
     scale["peak0"] = stored_peak(runner.last)
     reference = runner.reference
     if not np.any(reference.observed):
+        cause = zero_response(context, free, reference.times)
         context.warn(f"{context.scene.source}: dynamics: the level-0 response is zero at every step, so every "
-                     f"model's error is undefined (null in the rows): {zero_response(context, free)}; "
-                     f"drive a free region with a non-zero load")
+                     f"model's error is undefined (null in the rows): {cause}; drive a free region with a non-zero "
+                     f"load")
     series = [("level 0", 0, np.arange(system.n), runner.last)]
     spectra: dict = {}
     for m in sorted({m for spec in settings["models"] for m in spec["levels"]}):
