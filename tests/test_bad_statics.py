@@ -486,3 +486,40 @@ def test_the_scene_catalogue_leaves_no_stray_output(tmp_path, capsys):
     got, _ = run_cli(["run", scene, "--out", str(tmp_path / "out"), "--quiet"], capsys)
     assert got == 2 and not (tmp_path / "out").exists()
     assert not list(Path(tmp_path).glob(".out.staging-*"))
+
+
+def test_a_k_ff_factor_short_of_workspace_is_factored_again(monkeypatch):
+    """MumpsFactor (the exact transfer's K_ff) retries a workspace failure with ICNTL(14) = 100,
+    as the solves and the Schur complements do; another failure is raised at once."""
+    import scipy.sparse as sp
+
+    from peri_cg.errors import SolverError
+    from peri_cg.linalg import factor
+
+    real, tries = factor.MumpsFactor._set_up, []
+
+    def short_once(self, prefix, workspace):
+        tries.append(workspace)
+        if len(tries) == 1:
+            error = SolverError("MUMPS factorization of K_ff failed: INFOG(1) = -9")
+            error.infog = -9
+            raise error
+        real(self, prefix, workspace)
+
+    monkeypatch.setattr(factor.MumpsFactor, "_set_up", short_once)
+    K = sp.csr_matrix(np.array([[2.0, -1.0], [-1.0, 2.0]]))
+    with factor.MumpsFactor(K) as F:
+        assert np.allclose(F.solve(np.array([1.0, 1.0])), [1.0, 1.0], rtol=1e-14)
+    assert tries == [None, 100]
+
+    def broken(self, prefix, workspace):
+        tries.append(workspace)
+        error = SolverError("MUMPS factorization of K_ff failed: INFOG(1) = -5")
+        error.infog = -5
+        raise error
+
+    monkeypatch.setattr(factor.MumpsFactor, "_set_up", broken)
+    tries.clear()
+    with pytest.raises(SolverError, match="-5"):
+        factor.MumpsFactor(K)
+    assert tries == [None]

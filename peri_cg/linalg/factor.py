@@ -12,7 +12,7 @@ import scipy.sparse as sp
 
 from peri_cg.errors import SolverError
 from peri_cg.linalg.dense import cholesky
-from peri_cg.linalg.mumps import check_mumps, mumps_factor
+from peri_cg.linalg.mumps import WORKSPACE_ERRORS, WORKSPACE_RETRIES, check_mumps, mumps_factor
 
 
 class CholeskyFactor:
@@ -52,28 +52,43 @@ class MumpsFactor:
         self.n = K.shape[0]
         K = sp.csr_matrix(K)
         K.sort_indices()
-        self._A = PETSc.Mat().createAIJ(K.shape, csr=(K.indptr.astype(PETSc.IntType),
-                                                      K.indices.astype(PETSc.IntType), K.data), comm=comm)
-        self._A.assemble()
-        self._ksp = PETSc.KSP().create(comm)
-        try:
-            self._ksp.setOptionsPrefix(prefix)
-            self._ksp.setOperators(self._A)
-            self._ksp.setType("preonly")
-            pc = self._ksp.getPC()
-            pc.setType("cholesky")
-            pc.setFactorSolverType("mumps")
-            F = mumps_factor(pc, prefix)
-            self._ksp.setFromOptions()
+        for workspace in WORKSPACE_RETRIES:  # MUMPS's workspace estimate can fall short: more, then more
+            self._A = PETSc.Mat().createAIJ(K.shape, csr=(K.indptr.astype(PETSc.IntType),
+                                                          K.indices.astype(PETSc.IntType), K.data), comm=comm)
+            self._A.assemble()
+            self._ksp = PETSc.KSP().create(comm)
             try:
-                self._ksp.setUp()
-            except PETSc.Error as error:
-                raise SolverError(f"MUMPS factorization of K_ff failed: INFOG(1) = {F.getMumpsInfog(1)} "
-                                  f"(options prefix -{prefix})") from error
-            check_mumps(F, f"K_ff ({self.n} DOFs)", prefix)
-        except BaseException:
-            self.destroy()
-            raise
+                self._set_up(prefix, workspace)
+                return
+            except SolverError as error:
+                self.destroy()
+                if getattr(error, "infog", None) not in WORKSPACE_ERRORS or workspace == WORKSPACE_RETRIES[-1]:
+                    raise
+            except BaseException:
+                self.destroy()
+                raise
+
+    def _set_up(self, prefix: str, workspace: int | None) -> None:
+        from petsc4py import PETSc
+
+        self._ksp.setOptionsPrefix(prefix)
+        self._ksp.setOperators(self._A)
+        self._ksp.setType("preonly")
+        pc = self._ksp.getPC()
+        pc.setType("cholesky")
+        pc.setFactorSolverType("mumps")
+        F = mumps_factor(pc, prefix)
+        if workspace is not None:
+            F.setMumpsIcntl(14, workspace)
+        self._ksp.setFromOptions()
+        try:
+            self._ksp.setUp()
+        except PETSc.Error as error:
+            failure = SolverError(f"MUMPS factorization of K_ff failed: INFOG(1) = {F.getMumpsInfog(1)} "
+                                  f"(options prefix -{prefix})")
+            failure.infog = F.getMumpsInfog(1)
+            raise failure from error
+        check_mumps(F, f"K_ff ({self.n} DOFs)", prefix)
 
     def destroy(self):
         """Free the MUMPS factorization now (it holds the factors, often far more than K)."""
