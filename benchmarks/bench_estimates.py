@@ -10,7 +10,9 @@ from the scene alone (app/resources.py, as `check` prints them), so that `--load
 measurements of an earlier `--save FILE`) compares new estimates without rerunning anything.
 plate_localized_2d is measured as its scene's own comment suggests, with solve_levels = [0, 3]
 (level 3 alone, built exact): its full run builds level 1 for about 1,000 s at 18 GB, more than
-this machine's share. Stages that took less than FLOOR seconds are listed without a ratio (their
+this machine's share. The load average when each scene ran is printed with its whole run: on 2
+cores shared with other work the dense LAPACK solves slow by up to 10x (block_3d's level 1: 0.26 s
+alone, 3.2 s at a load of 6), which no estimate from the sizes can know. Stages that took less than FLOOR seconds are listed without a ratio (their
 time is Python's and PETSc's fixed cost, not the work the estimate counts); the peak memory
 compares the estimate's peak (the process's baseline plus the stages held) with ru_maxrss.
 `--write-docs` puts the table into docs/performance.md (section `estimates`). The machine is shared
@@ -58,6 +60,7 @@ def write(scene: dict, directory: str) -> str:
 
 def measure(path: str, out: str) -> dict:
     """Run the scene in a child: wall seconds, peak resident bytes, the stages' seconds."""
+    load = os.getloadavg()[0]
     t0 = time.perf_counter()
     child = subprocess.Popen([str(REPO / ".venv" / "bin" / "peri-cg"), "run", path, "--out", out, "--quiet"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=REPO)
@@ -68,7 +71,7 @@ def measure(path: str, out: str) -> dict:
         return {"failed": err.strip().splitlines()[-1] if err.strip() else f"status {status}"}
     with open(os.path.join(out, "report.json")) as f:
         report = json.load(f)
-    return {"wall": seconds, "peak": usage.ru_maxrss * 1024.0,
+    return {"wall": seconds, "peak": usage.ru_maxrss * 1024.0, "load": max(load, os.getloadavg()[0]),
             "stages": {s["name"]: s["seconds"] for s in report["stages"] if s["ran"]}}
 
 
@@ -117,7 +120,8 @@ def table(results: dict, short: bool = False) -> tuple[str, list[str]]:
                 misses.append(f"{name} {stage}: {r:.2f}")
         total = resources.total_seconds(rows)
         r = total / measured["wall"]
-        lines.append(f"| {name} | **whole run** | {total:.3g} | {measured['wall']:.3g} | {r:.2f} |")
+        busy = f" (load {measured['load']:.1f} on {os.cpu_count()} cores)" if "load" in measured else ""
+        lines.append(f"| {name} | **whole run**{busy} | {total:.3g} | {measured['wall']:.3g} | {r:.2f} |")
         if measured["wall"] >= FLOOR and not 0.5 <= r <= 2.0:
             misses.append(f"{name} whole run: {r:.2f}")
         r = peak / measured["peak"]

@@ -1,11 +1,15 @@
 """Memory and time of a run's stages, estimated from the sizes before anything is spent.
 
 `body_bytes(n, dim, horizon_over_spacing)` is checked before a grid body is allocated (a body too
-large is refused from its node count alone); `estimates(plan, model, sizes, method)` gives each
-stage's bytes and seconds from the level-0 nodes, bonds and DOFs, each level's DOFs and the
-coarsening method's own `estimate(n0, nonzeros0, n_m, dim)` (coarsening/base.py); `guard` refuses
-a run whose memory does not fit MemAvailable (/proc/meminfo), naming the first stage that does
-not fit and the remedy. The numbers and the rates they assume are in docs/sizing.md.
+large is refused from its node count alone; a family has at most the body's other nodes);
+`estimates(plan, model, sizes, method)` gives the bytes and seconds of every stage the plan runs
+from the level-0 nodes, bonds and DOFs, each level's DOFs and the coarsening method's own
+`estimate` / `solve_estimate` (coarsening/base.py, sizing.py): model, assemble, coarsen and solve
+levels, dynamics, stability, error_vs_runtime, the figures and files; `peak_bytes` and
+`total_seconds` the run's; `guard` refuses a run whose memory does not fit MemAvailable
+(/proc/meminfo), naming the first stage that does not fit, the field that asks for it and the
+remedy. The numbers and the rates they assume: docs/sizing.md, and docs/performance.md for the
+estimates against measurements (benchmarks/bench_estimates.py).
 """
 from __future__ import annotations
 
@@ -212,9 +216,11 @@ def dynamics_steps(plan, model, K0=None) -> tuple[int, str]:
 
             K0 = stiffness(model.body, model.bonds, model.materials, model.mixing)
         lam = power_lambda_max(K0, np.repeat(masses(model), model.dof))
+        if not lam > 0 or not math.isfinite(lam):  # no stiffness to bound the step: the stage says why
+            return 1, field
         limit = 2.0 / lam if settings["first_order"] else 2.0 / math.sqrt(lam)
         dt = settings["dt_fraction"] * limit
-    return int(math.ceil(settings["end_time"] / dt - 1e-9)), field
+    return max(1, int(math.ceil(settings["end_time"] / dt - 1e-9))), field
 
 
 def masses(model):
@@ -243,8 +249,8 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
             seconds += 10.0 * n_f**3 / DENSE_RATE  # the floating block's modes, once per level
         for spec in (spec for spec in settings["models"] if m in spec["levels"]):
             name = spec["approximation"]
-            aux = n_f if name in FLOATING_AUX else (int(spec["parameter"]) if name in ("craig_bampton",
-                                                                                        "block_krylov") else 0)
+            knob = spec["parameter"] if isinstance(spec["parameter"], (int, float)) else 0
+            aux = n_f if name in FLOATING_AUX else (int(knob) if name in ("craig_bampton", "block_krylov") else 0)
             n_s = n_c + min(aux, n_f)
             per_step = STEP_SECONDS + 4.0 * n_s * n_s / DENSE_RATE
             seconds += (4 * steps + passive) * per_step + steps * ENERGY_STEP_SECONDS + 8.0 * n_s**3 / DENSE_RATE
