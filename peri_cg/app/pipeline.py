@@ -18,6 +18,7 @@ import time
 
 from peri_cg.app.outdir import OutputDir
 from peri_cg.app.plan import Plan, make_plan
+from peri_cg.app.progress import running
 from peri_cg.app.report import markdown
 from peri_cg.app.scene import Model, Scene
 from peri_cg.app.stages import Context, StageRecord, Step, remapped
@@ -86,7 +87,7 @@ class Runner:
         log_stage.push()
         t0 = time.perf_counter()
         try:
-            with remapped(context.scene, step.stage.errors):
+            with remapped(context.scene, step.stage.errors), running(f"stage {step.name}", context.comm):
                 step.run(context)
         finally:
             record.seconds = time.perf_counter() - t0

@@ -12,10 +12,15 @@
       peri-cg: coarsen: 1/3 levels done, 12 s elapsed, about 24 s left
       peri-cg: coarsen: 1/3 levels done, the next running for 10 s, 22 s elapsed
 
-The timer thread only logs (no MPI, no PETSc), and stops when the iteration ends however it ends.
+`running(what, comm)` is the heartbeat alone, for a stage with no items to count (a dynamics run,
+a sweep, one long factorization): off a terminal, ``peri-cg: stage dynamics: running for 20 s``
+every `interval` seconds while it runs, silent while a `progress` inside it shows its own lines.
+
+The timer threads only log (no MPI, no PETSc), and stop when the iteration or stage ends however it ends.
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import threading
@@ -24,6 +29,7 @@ import time
 log = logging.getLogger(__name__)
 
 INTERVAL = 10.0  # seconds between plain lines
+_ACTIVE = [0]    # progress loops showing their own lines now (a stage's heartbeat is quiet meanwhile)
 
 
 def progress(items, what: str, comm=None, unit: str = "level", interval: float | None = None, stream=None):
@@ -36,6 +42,30 @@ def progress(items, what: str, comm=None, unit: str = "level", interval: float |
 
         return tqdm(items, desc=f"peri-cg: {what}", unit=unit, leave=False, file=stream)
     return Plain(items, what, unit, interval)
+
+
+@contextlib.contextmanager
+def running(what: str, comm=None, interval: float | None = None, stream=None):
+    """Off a terminal, on rank 0: a line every `interval` seconds while the block runs (see above)."""
+    stream = sys.stderr if stream is None else stream
+    if (comm is not None and comm.getRank() != 0) or _is_terminal(stream):
+        yield
+        return
+    interval = INTERVAL if interval is None else float(interval)
+    start, stop = time.perf_counter(), threading.Event()
+
+    def heartbeat():
+        while not stop.wait(interval):
+            if _ACTIVE[0] == 0:
+                log.info("%s: running for %s", what, _seconds(time.perf_counter() - start))
+
+    thread = threading.Thread(target=heartbeat, name=f"peri-cg progress {what}", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 def _is_terminal(stream) -> bool:
@@ -100,6 +130,7 @@ class Plain:
         thread = threading.Thread(target=heartbeat, name=f"peri-cg progress {self.what}", daemon=True)
         thread.start()
         step = max(1, (self.total or 10) // 10)
+        _ACTIVE[0] += 1
         try:
             for item in self.items:
                 yield item
@@ -119,5 +150,6 @@ class Plain:
                             self._emit(f"{done} {self._units(done)} done, {_seconds(elapsed)} elapsed")
                         state["last"] = now
         finally:
+            _ACTIVE[0] -= 1
             stop.set()
             thread.join()
