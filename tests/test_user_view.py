@@ -227,6 +227,31 @@ def test_progress_heartbeat_stops_when_the_loop_fails(progress_lines):
     assert not [t for t in threading.enumerate() if t.name.startswith("peri-cg progress")]
 
 
+def test_a_long_stage_has_a_heartbeat(progress_lines):
+    """A stage with nothing to count (dynamics, a sweep, one factorization): a line every
+    `interval` seconds while it runs, and none after it ended."""
+    from peri_cg.app.progress import running
+
+    with running("stage dynamics", interval=0.1, stream=io.StringIO()):
+        time.sleep(0.35)
+    lines = progress_lines()
+    assert len(lines) >= 2 and all(line.startswith("stage dynamics: running for ") for line in lines), lines
+    time.sleep(0.25)
+    assert len(progress_lines()) == len(lines)
+
+
+def test_a_stage_heartbeat_is_quiet_on_a_terminal_and_under_a_progress_loop(progress_lines):
+    from peri_cg.app.progress import progress, running
+
+    with running("stage spectra", interval=0.05, stream=Terminal()):
+        time.sleep(0.2)
+    assert progress_lines() == []
+    with running("stage coarsen", interval=0.05, stream=io.StringIO()):
+        for _ in progress([0], "coarsen", interval=60, stream=io.StringIO()):
+            time.sleep(0.3)
+    assert not [line for line in progress_lines() if line.startswith("stage coarsen")], progress_lines()
+
+
 def test_a_run_logged_to_a_file_shows_the_levels(tmp_path):
     """peri-cg run with stderr a pipe (not a terminal): plain progress lines; --quiet: none."""
     scene = write_scene(tmp_path, small())
