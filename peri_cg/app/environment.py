@@ -252,11 +252,14 @@ def unused_option_warnings(ignore=()) -> list[str]:
     Options named in `ignore` are left out (those an earlier command of this process set)."""
     try:
         left = [(name, value) for name, value in unused_options() if name not in set(ignore)]
-        if not left:
-            return []
-        known = known_options()
     except (OSError, AttributeError, ValueError):  # no /proc, no libpetsc symbol: no warning rather than a failed run
         return []
+    if not left:
+        return []
+    try:
+        known = known_options()
+    except Exception:  # noqa: BLE001 - a failed -help capture costs the suggestions, never the run
+        known = list(GLOBAL_OPTIONS)
     out = []
     for name, value in left:
         given = f"-{name}" + (f" {value}" if value not in (None, "") else "")
