@@ -75,7 +75,8 @@ SCHEMA: dict[str, Any] = {
                  "stability": ((bool, dict), False, None), "error_vs_runtime": (bool, False, None)}, False),
     # Which route a run under MPI takes (app/plan.py `route`; docs/scenes.md).
     "parallel": ({"route": (str, False, ("auto", "distributed", "replicated"))}, False),
-    # Dynamics on level 0 and coarse models of it (app/stages/dynamics.py checks the values; docs/scenes.md).
+    # Dynamics on level 0 and coarse models of it (app/stages/dynamics_checks.py checks the values, each model's
+    # parameter by its approximation's knob: a count, lags or a time; docs/scenes.md).
     "dynamics": ({"integrator": (str, True, tuple(INTEGRATORS)), "dt": (NUM, False, None),
                   "dt_fraction": (NUM, False, None), "steps": (int, False, None), "end_time": (NUM, False, None),
                   "mass": (str, False, ("lumped", "consistent")), "output_every": (int, False, None),
