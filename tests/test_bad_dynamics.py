@@ -302,3 +302,24 @@ def test_a_count_of_the_whole_floating_block_is_exact_and_one_more_is_refused(tm
         code, err, _ = outcome(tmp_path / command, capsys,
                                model(approximation=approximation, parameter=n + 1, **options), command)
         assert code == 2 and f"use parameter <= {n}" in err, err
+
+
+def test_a_krylov_space_larger_than_the_floating_block_stops_at_its_dimension(PETSc):
+    """The library itself (no scene check in front): 100,000 vectors asked of a small floating block
+    give the whole block at once, exact, instead of growing a basis of round-off forever."""
+    import time
+
+    import numpy as np
+
+    from peri_cg.dynamics import approximations as ap
+    from peri_cg.examples import scalar_lattice
+
+    s = scalar_lattice(n=4).split
+    n_f = len(s.floating)
+    t0 = time.perf_counter()
+    for start, options in (("coarse", {}), ("load", {"load": np.ones(s.system.n)})):
+        coarse = ap.block_krylov(s, 100_000, start=start, **options)
+        assert coarse.n_aux <= n_f, (start, coarse.n_aux, n_f)
+        assert np.all(np.isfinite(coarse.system.K))
+    assert time.perf_counter() - t0 < 10
+    assert ap.block_krylov(s, 100_000).n_aux == n_f  # from T the whole block is reached
