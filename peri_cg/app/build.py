@@ -17,6 +17,7 @@ from peri_cg.app.schema import NUM, REGION_SHAPES, Scene, SceneError
 from peri_cg.app.words import boundary_conditions
 from peri_cg.errors import InputError
 from peri_cg.model import bonds as bonds_mod
+from peri_cg.model import pieces
 from peri_cg.model.body import Ball, Body, Box, grid
 from peri_cg.model.materials import LPS, BondBased, Diffusion
 
@@ -287,6 +288,12 @@ def _cracks(scene: Scene, body: Body) -> list:
     return cracks
 
 
+def _solves_statics(scene: Scene) -> bool:
+    """Does the scene ask for a static solve (app/plan.py's rule: solve_levels, or invariance)?"""
+    outputs = scene.section("outputs")
+    return bool(outputs.get("solve_levels")) or bool(outputs.get("invariance", False))
+
+
 def build(scene: Scene, bonds: bool = True) -> Model:
     """The library objects of a scene, checked against its geometry; `bonds=False` leaves the
     bonds out (Model.bonds None: the distributed route finds them rank by rank)."""
@@ -350,6 +357,8 @@ def build(scene: Scene, bonds: bool = True) -> Model:
         scene, dof, physics, lambda field, name: resolve_region(scene, field, name, body, regions))
     try:
         problem = Problem(conditions, body.volumes, dof, body.points)
+        if bonds is not None and _solves_statics(scene):  # what the run's solve refuses, `check` refuses too
+            problem.check_level_0(pieces.from_pairs(body.n_nodes, bonds.pairs))
     except InputError as error:
         raise scene.error("boundary", str(error)) from None
     mixing = scene.section("bonds").get("mixing", "harmonic")

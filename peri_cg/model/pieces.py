@@ -24,6 +24,16 @@ def components(K, dof: int) -> tuple[int, np.ndarray]:
     return connected_components(as_operator(K).node_graph(dof), directed=False)
 
 
+def from_pairs(n_nodes: int, pairs: np.ndarray) -> np.ndarray:
+    """The piece of each node (a label) of the graph whose edges are the bonds `pairs` (n_bonds, 2):
+    the pieces of K for any law, since every term of K couples nodes joined by bonds."""
+    import scipy.sparse as sp
+
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n_nodes, n_nodes))
+    return connected_components(graph, directed=False)[1]
+
+
 def rigid_modes_matrix(points: np.ndarray, dof: int, centre: np.ndarray | None = None) -> np.ndarray:
     """Rigid motions evaluated at the points, (n dof, n_modes), not orthonormalized; rotations
     about `centre` (default: the points' mean)."""

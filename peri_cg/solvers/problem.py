@@ -110,27 +110,37 @@ class Problem:
         # Pieces are those of level 0 (a Schur complement couples no two pieces); the graph of a dense
         # coarse K would cost O(n^2) to rebuild.
         labels = level.pieces if level.pieces is not None else pieces.components(level.operator, level.dof)[1]
-        fixed, _ = self.constraints(level)
-        constrained = np.zeros(level.n_dofs, dtype=bool)
+        self.check_held(labels, level.nodes, self.constraints(level)[0], f"level {level.index}")
+
+    def check_level_0(self, labels: np.ndarray) -> None:
+        """`check_supported` on level 0 from its pieces (a label per node, e.g. of the bond graph,
+        pieces.from_pairs), before any stiffness is assembled: what `peri-cg check` can tell."""
+        if self.points0 is not None and self.conditions:
+            self.check_held(labels, np.arange(len(labels)), self._constraints(lambda nodes: nodes)[0], "level 0")
+
+    def check_held(self, labels: np.ndarray, nodes: np.ndarray, fixed: np.ndarray, where: str) -> None:
+        """InputError naming the first piece (label per node of `nodes`, level-0 indices) whose rigid
+        motion the constrained DOFs `fixed` (of these nodes, interleaved) leave free."""
+        constrained = np.zeros(len(nodes) * self.dof, dtype=bool)
         constrained[fixed] = True
-        constrained = constrained.reshape(level.n_nodes, level.dof)
-        points = self.points0[level.nodes]
+        constrained = constrained.reshape(len(nodes), self.dof)
+        points = self.points0[nodes]
         for piece in np.unique(labels):
             members = np.flatnonzero(labels == piece)
-            if not pieces.pins_rigid_motion(points[members], level.dof, points.shape[1], constrained[members]):
-                nodes = level.nodes[members]
+            if not pieces.pins_rigid_motion(points[members], self.dof, points.shape[1], constrained[members]):
                 held = constrained[members]
                 if held.any():  # held, but not enough: say what the conditions leave free
                     at = np.count_nonzero(held.any(axis=1))
                     how = (f"is held by displacement conditions at only {at} of its nodes ({np.count_nonzero(held)} "
                            f"DOFs), which leave a rigid motion of it free ({RIGID_FREE.get(points.shape[1], '')})")
-                    where = "two nodes" if points.shape[1] == 2 else "three nodes not on one line"
-                    fix = (f"prescribe every component at {where} or more of it" if level.dof > 1
+                    where_nodes = "two nodes" if points.shape[1] == 2 else "three nodes not on one line"
+                    fix = (f"prescribe every component at {where_nodes} or more of it" if self.dof > 1
                            else "prescribe the field at a node of it")
                 else:
                     how, fix = "is not held by any displacement condition", "prescribe a displacement on it"
-                raise InputError(f"level {level.index}: piece {piece} of the body ({len(nodes)} nodes: "
-                                 f"{nodes[:12].tolist()}{' ...' if len(nodes) > 12 else ''}) {how}, so the "
+                chosen = nodes[members]
+                raise InputError(f"{where}: piece {piece} of the body ({len(chosen)} nodes: "
+                                 f"{chosen[:12].tolist()}{' ...' if len(chosen) > 12 else ''}) {how}, so the "
                                  f"constrained problem is singular; {fix} or remove it from the body")
 
     def nodes_to_keep(self) -> np.ndarray:
@@ -149,10 +159,14 @@ class Problem:
 
     def constraints(self, level: Level) -> tuple[np.ndarray, np.ndarray]:
         """(constrained DOFs, their values) of the level."""
+        return self._constraints(level.local)
+
+    def _constraints(self, local_of) -> tuple[np.ndarray, np.ndarray]:
+        """`constraints` with `local_of(level-0 nodes)` their positions on the level."""
         dofs, values = [], []
         for c in self.conditions:
             if isinstance(c, Displacement):
-                local = level.local(np.atleast_1d(c.nodes))
+                local = local_of(np.atleast_1d(c.nodes))
                 for a, value in enumerate(c.values):
                     if value is not None:
                         dofs.append(self.dof * local + a)
