@@ -237,7 +237,7 @@ def approximate_exact(report):
     row = rows(report)["markovian on a localized level"]
     warned = [w for w in report["warnings"] if "approximation 'exact' on level 1" in w]
     assert len(warned) == 1 and "'localized'" in warned[0], report["warnings"]
-    bound = float(re.search(r"static error of ([0-9.e+-]+)", warned[0]).group(1))
+    bound = float(re.search(r"error bound \(error_bound\) of ([0-9.e+-]+)", warned[0]).group(1))
     assert bound > 0 and f"{row['error_long']:.2e}" in warned[0]
     assert row["error_long"] > 1e-12  # not exact, as the warning says
 

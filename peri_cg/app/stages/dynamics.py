@@ -2,8 +2,8 @@
 
 `read(scene, levels, outputs)` (app/stages/dynamics_checks.py) checks the section's values for
 make_plan (app/plan.py) and returns the plan's `dynamics` settings (None without the section); what
-needs the step or the level is checked here again once they are known. The stage builds the level-0 system on
-the free DOFs (the [[boundary]] displacement DOFs held at zero, the [[dynamics.prescribed]] DOFs
+needs the step or the level is checked here again once they are known. The stage builds the
+level-0 system on the free DOFs (the [[boundary]] displacement DOFs held at zero, the [[dynamics.prescribed]] DOFs
 moving as prescribed), its loads, and runs level 0 (the reference) and every [[dynamics.model]] on
 each of its levels through peri_cg.dynamics.study.Runner, with the same integrator and step. Each
 run is checked: its energy balance holds to round-off (central differences, Newmark, Crank-Nicolson:
@@ -227,8 +227,8 @@ def approximate_exact(context: Context, spec: dict, m: int, row) -> str:
     hierarchy = context.hierarchy
     bound = float(hierarchy[m].stats.get("error_bound", float("nan")) or 0.0)
     return (f"{context.scene.source}: dynamics.model[{spec['index']}]: approximation 'exact' on level {m} is exact "
-            f"only for the exact method: this level's K^m is {hierarchy.method.name!r}'s, certified to a relative "
-            f"static error of {bound:.2e}, so the model (reported as {row.method!r}) is approximate (error_long "
+            f"only for the exact method: this level's K^m is {hierarchy.method.name!r}'s, with a relative static "
+            f"error bound (error_bound) of {bound:.2e}, so the model (reported as {row.method!r}) is approximate (error_long "
             f"{row.error_long:.2e}); use coarsening.method = 'exact' for an exact coarse model")
 
 
