@@ -70,6 +70,7 @@ MEASURED = {
     "localized radius 3": lambda: dict(copy.deepcopy(BASE), body=dict(BASE["body"], spacing=0.025),
                                        coarsening={"levels": 2, "method": "localized", "radius": 3}),
     "dynamics": lambda: dynamics_scene(),
+    "error_vs_runtime": lambda: dict(copy.deepcopy(BASE), outputs=dict(BASE["outputs"], error_vs_runtime=True)),
 }
 
 

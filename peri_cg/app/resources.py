@@ -28,6 +28,9 @@ BASELINE_BYTES = 150 * 2**20
 # Seconds of a run before its first stage (the interpreter, numpy, PETSc, SLEPc imported), and the
 # fixed flops of a stage (its Python), measured on the shipped scenes (docs/performance.md).
 START_SECONDS, STAGE_FLOPS = 2.0, 1.0e9
+# The first dense LAPACK call of a run (numpy's OpenBLAS waking its threads): 0.05-0.6 s measured,
+# the more the busier the machine (plate_hole_2d's first level solve, a 456-DOF Cholesky: 0.53 s).
+FIRST_LAPACK_SECONDS = 0.2
 # The share of MemAvailable a run may plan to use.
 USABLE = 0.8
 
@@ -86,9 +89,14 @@ def estimates(plan, model, sizes: list[int], method, n_bonds: int | None = None,
         if m > 0:
             e = capped(method.estimate(n0, nonzeros0, sizes[m] * dof, dim), n0, nonzeros0, sizes[m] * dof)
             rows.append({"stage": f"coarsen level {m}", "bytes": float(e["bytes"]), "flops": float(e["flops"])})
+    warm = False  # numpy's LAPACK (OpenBLAS) pays its first dense call once: threads and buffers
     for m in plan.solve_levels:
-        e = solve_cost(method, n0, nonzeros0, sizes[m] * dof, dim, m)
-        rows.append({"stage": f"solve level {m}", "bytes": e["bytes"], "flops": e["flops"]})
+        n_m = sizes[m] * dof
+        e = solve_cost(method, n0, nonzeros0, n_m, dim, m)
+        first = m > 0 and not warm and level_nonzeros(method, n0, nonzeros0, n_m, dim) >= n_m * n_m
+        warm = warm or first
+        rows.append({"stage": f"solve level {m}", "bytes": e["bytes"],
+                     "flops": e["flops"] + (FIRST_LAPACK_SECONDS * FLOPS_PER_SECOND if first else 0.0)})
     for row in rows:
         row["seconds"] = row.pop("flops") / FLOPS_PER_SECOND
     if plan.dynamics is not None:

@@ -82,10 +82,10 @@ class Exact(Coarsener):
         return {"bytes": 8 * n_m**2 * 2 + 20 * nonzeros0, "flops": factor + front * n_m**2 * n0 ** 0.5}
 
     def solve_estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
-        """The dense factor of the level (LAPACK Cholesky, n_m^3 / 8 at the rate: 2.5e10 flop/s on two
+        """The dense factor of the level (LAPACK Cholesky, n_m^3 / 10 at the rate: 3e10 flop/s on two
         cores) and the copy into a PETSc dense matrix (300 n_m^2): the composite bar's level 1 (3562
-        DOFs) in 1.0 s."""
-        return {"bytes": 8.0 * n_m * n_m, "flops": n_m**3 / 8.0 + 300.0 * n_m * n_m}
+        DOFs) in 1.0 s, plate_localized_2d's exact level 3 (4850) in 1.25 s."""
+        return {"bytes": 8.0 * n_m * n_m, "flops": n_m**3 / 10.0 + 300.0 * n_m * n_m}
 
     def transfer(self, hierarchy, fine: int, coarse: int) -> ExactTransfer:
         key = (fine, coarse)

@@ -40,6 +40,12 @@ class Implicit(Coarsener):
         self.tolerance, self.radius = float(tolerance), int(radius)
         self._operators: list[ImplicitSchur] = []
 
+    def estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
+        """The preconditioner, the localized level at `radius` (its patches, P and K^m: Localized's
+        estimate), and the certified lambda_min of K_ff (a shift-invert factorization of about K^0's)."""
+        e = Localized(radius=self.radius).estimate(n0, nonzeros0, n_m, dim)
+        return {"bytes": e["bytes"] + 12.0 * nonzeros0 * 8, "flops": e["flops"] + 2500.0 * n0**1.5}
+
     def solve_estimate(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
         """Outer CG (about 10 iterations), each an inner CG on K_ff (about 30 products of K^0), plus
         the factor of the localized preconditioner."""

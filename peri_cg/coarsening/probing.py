@@ -36,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from peri_cg.coarsening import sizing
 from peri_cg.coarsening.layout import free_mask
 from peri_cg.coarsening.localized import Localized
 from peri_cg.errors import InputError
@@ -121,8 +122,9 @@ class Probing(Localized):
         row = min(n_m, np.pi ** (dim / 2) * float(radius) ** dim * dim + dim)
         fill = 8.0 if dim <= 2 else 40.0
         factor = 2500.0 * n0**1.5 if dim <= 2 else 150.0 * n0**2
+        tries = sizing.try_flops(n0) * (1 if self.radius is not None else 3)  # each with its certificate
         return {"bytes": 12 * (2 * n0 * row + self.nonzeros_estimate(n0, nonzeros0, n_m, dim)) + 12 * nonzeros0 * fill,
-                "flops": factor + solves * 4.0 * nonzeros0 * fill}
+                "flops": factor + solves * 4.0 * nonzeros0 * fill + tries}
 
 def colours(points: np.ndarray, cell: float, spacing: int, separation: float) -> np.ndarray:
     """A colour per point such that two points of one colour lie more than `separation` apart:

@@ -8,6 +8,15 @@ import numpy as np
 
 from peri_cg.coarsening.exact import Exact
 
+# The fixed cost of one try of a radius (its certificate's eigenvalue solves, the Python around them), in
+# flops at app/resources.py's rate (0.25 s), measured in error_vs_runtime's rows on a small plate.
+TRY_FLOPS = 2.5e9
+
+
+def try_flops(n0: float) -> float:
+    """TRY_FLOPS on a body of 1000 DOFs or more, less on a smaller one (0.1 s a level on 252 DOFs)."""
+    return TRY_FLOPS * min(1.0, n0 / 1000.0)
+
 
 def dense(self, n0: int, n_m: int, dim: int, dense_fraction: float = 0.25, exact_bytes: float = 2**28) -> int:
     """The radius the estimates assume, negative when `dense_anyway` would build the level exact:
@@ -41,10 +50,9 @@ def build(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
     (2D; 200 p^2 in 3D) with the correctors' solves, and its factor (12 B x fill 4 x the patch's
     nonzeros) kept while the level is built (plate_distributed_2d, radius 4: 0.8 and 1.0 GB at its
     levels 1 and 2, 10 and 17 s); P's rows and K^m's; the certificate's factorization of K_ff. A
-    search for a tolerance tries about two smaller radii first (1.5x). A level that `dense_anyway`
-    builds exact: the exact method's estimate."""
-    from peri_cg.coarsening.exact import Exact
-
+    search for a tolerance tries about two smaller radii first (2x). A level that `dense_anyway`
+    builds exact: the exact method's estimate. Each try has a fixed cost, its certificate's eigenvalue
+    solves and Python (`try_flops`: 0.25 s; a search about 3 tries, 0.4-1.3 s a level of 380 DOFs)."""
     radius = dense(self, n0, n_m, dim)
     if radius < 0:
         return Exact().estimate(n0, nonzeros0, n_m, dim)
@@ -56,11 +64,12 @@ def build(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
     # patches as large as the body repeat (the same node set: one factorization reused)
     factorizations = max(1.0, 0.75 * n_m / (dim * group**dim) * max(0.02, 1.0 - reach / n0))
     flops = factorizations * (7500.0 * patch**1.5 if dim <= 2 else 200.0 * patch**2)
-    searched = 1.0 if self.radius is not None else 1.5
+    searched = 1.0 if self.radius is not None else 2.0
     nonzeros_P = n0 * min(n_m, (2 * (radius + group) + 3) ** dim * dim)
     memory = (factorizations * 12.0 * 4.0 * patch * per_row
               + 12.0 * (2 * nonzeros_P + level_nonzeros(self, n0, nonzeros0, n_m, dim)))
-    return {"bytes": memory, "flops": searched * flops + 2500.0 * n0**1.5 + 4.0 * nonzeros_P * per_row}
+    tries = try_flops(n0) * (1 if self.radius is not None else 3)
+    return {"bytes": memory, "flops": searched * flops + 2500.0 * n0**1.5 + 4.0 * nonzeros_P * per_row + tries}
 
 
 def solve(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
