@@ -109,6 +109,13 @@ def pin(values):
     return apply
 
 
+def heat(s):
+    """The scene as nonlocal diffusion: hot left end, cold right end."""
+    s["material"] = [{"name": "m", "law": "diffusion", "conductivity": 1.0, "region": "all"}]
+    s["boundary"] = [{"region": "left", "temperature": [100.0]}, {"region": "right", "temperature": [0.0]}]
+    return s
+
+
 def band(modulus, levels=1):
     """A soft band across the plate (in series with the rest), of the given Young's modulus (the rest 1e9)."""
     def apply(s):
@@ -283,11 +290,19 @@ CATALOGUE = [
     (chain(sliver(rows=3), method("exact", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [], exact_levels()),
     (bar_3d, 0, 0, [], both(exact_levels(), nodes_of(80, 29))),
     (chain(bar_3d, method("localized", levels=1)), 0, 0, [], within_estimate),
-    # one node thick: no method can coarsen it (no stiffness across); refused in one line
-    (chain(sliver(rows=1), method("localized", levels=1)), 0, 2, ["coarsening.method", "one node thick",
-                                                                 "method = 'exact'"], None),
-    (chain(sliver(rows=1), method("implicit", levels=1)), 0, 2, ["coarsening.method", "lower-dimensional"], None),
-    (chain(sliver(rows=1), method("exact", levels=1)), 0, 2, ["singular"], None),
+    # a solid one node thick: no stiffness across it on any level; refused by check and run alike
+    (chain(sliver(rows=1), method("localized", levels=1)), 2, 2, ["body", "20 nodes lie on a line", "one node thick",
+                                                                 "two or more nodes across"], None),
+    (chain(sliver(rows=1), method("implicit", levels=1)), 2, 2, ["body", "one node thick"], None),
+    (chain(sliver(rows=1), method("exact", levels=1)), 2, 2, ["body", "one node thick", "make the scene 1D"], None),
+    (chain(sliver(rows=1), mutate("coarsening", {"levels": 0}), outputs(solve_levels=[0])), 2, 2,
+     ["body", "one node thick"], None),
+    (chain(bar_3d, mutate("body.extent", [1.0, 0.1, 0.05])), 2, 2, ["body", "lie on a plane"], None),
+    # ... while a scalar field on a line of nodes is well posed: interpolated along its own line
+    (chain(sliver(rows=1), heat, method("localized", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
+     within_estimate),
+    (chain(sliver(rows=1), heat, method("exact", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
+     exact_levels()),
     # a level that keeps nearly every node (was: MUMPS INFOG(1) = -8 on the 2-DOF K_ff)
     (nearly_all, 0, 0, [], both(exact_levels(), nodes_of(100, 99))),
     (chain(nearly_all, method("exact", levels=1, schur_from="previous_level")), 0, 0, [], exact_levels()),
@@ -398,6 +413,24 @@ def test_a_sliver_level_spans_both_rows_on_the_lattice():
     index = np.rint((plate.points - plate.points.min(axis=0)) / plate.h).astype(int)
     nodes, _ = level_nodes(plate, 1)[1]
     assert np.array_equal(nodes, np.flatnonzero(np.all(index % 2 == 0, axis=1)))
+
+
+def test_interpolation_within_a_lower_dimensional_body():
+    """Nodes on a line in 2D (or a plane in 3D) are interpolated in their own coordinates, linear
+    fields reproduced; fine nodes off the coarse nodes' line are refused with the field and a fix."""
+    from peri_cg.coarsening.interpolation import linear_weights
+    from peri_cg.errors import InputError
+
+    x = np.linspace(0.0, 1.0, 21)
+    for fine in (np.column_stack([x, 0.3 + 0 * x]), np.column_stack([x, 2 * x, 0.5 - x])):
+        W = linear_weights(fine[::2], fine).toarray()
+        assert np.abs(W @ fine[::2] - fine).max() <= 1e-14 and np.abs(W.sum(axis=1) - 1).max() <= 1e-14
+    plane = np.array([[i, j, 0.0] for i in range(6) for j in range(6)]) * 0.1
+    coarse = plane[::2]
+    assert np.abs(linear_weights(coarse, plane).toarray() @ coarse - plane).max() <= 1e-14
+    with pytest.raises(InputError, match="coarsening.keep") as caught:
+        linear_weights(np.column_stack([x, 0 * x])[::2], np.array([[0.5, 0.4]]))
+    assert caught.value.field == "coarsening.method"
 
 
 def test_a_2x2_bar_level_spans_three_dimensions():

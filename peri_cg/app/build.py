@@ -100,6 +100,19 @@ def _check_coincident(scene: Scene, body: Body) -> None:
                                   f"precision of K; merge or remove them in the node file")
 
 
+def _check_thickness(scene: Scene, body: Body) -> None:
+    """A solid whose nodes lie on a line (2D) or a plane (3D), one node thick: no bond has a component
+    across it, so no level has stiffness there (refused here, for `check` as for `run`)."""
+    from peri_cg.coarsening.selection import spanned
+
+    dims, _ = spanned(body.points, body.h)
+    if body.n_nodes > 1 and dims < scene.dim:
+        shape = "a line" if dims <= 1 else "a plane"
+        raise scene.error("body", f"its {body.n_nodes} nodes lie on {shape}, one node thick: a {scene.dim}D solid has "
+                                  f"no stiffness across it, so every level is singular; give the body two or more "
+                                  f"nodes across (extent at least two spacings), or make the scene {dims}D")
+
+
 def _check_size(scene: Scene, extent: np.ndarray, spacing: float, origin) -> None:
     """Before a grid is allocated: its node count against the free memory, and its distance from the
     origin against its size (coordinates of 1e8 body sizes keep no digit of a bond's length)."""
@@ -334,6 +347,8 @@ def build(scene: Scene, bonds: bool = True) -> Model:
                           f"all materials must use the same influence function, got {influences}; "
                           f"give each material influence = {influences[0]!r}")
     dof = 1 if kinds == {Diffusion} else scene.dim
+    if dof > 1:
+        _check_thickness(scene, body)
 
     horizon = scene.section("horizon")
     if ("factor" in horizon) == ("delta" in horizon):

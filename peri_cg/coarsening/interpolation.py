@@ -47,6 +47,9 @@ def linear_weights_near(coarse: np.ndarray, fine: np.ndarray, tie: float | None 
     d = coarse.shape[1]
     if d == 1:
         return _interval_weights(coarse[:, 0], fine[:, 0])
+    flat = _in_own_hull(coarse, fine)
+    if flat is not None:  # a body one node thick (a diffusion line in 2D): interpolate in its own coordinates
+        return linear_weights_near(*flat, tie)
     tie = 1e-9 * float(np.ptp(coarse, axis=0).max()) if tie is None else tie
     tree = cKDTree(coarse)
     rows, todo, n, looked = [], np.arange(len(fine)), 2**d, 0.0
@@ -60,8 +63,8 @@ def linear_weights_near(coarse: np.ndarray, fine: np.ndarray, tie: float | None 
         todo = todo[~ok]
         if len(todo) and n == len(coarse):
             raise InputError(f"{len(todo)} fine nodes cannot be interpolated linearly from the level's nodes: these "
-                             f"lie in a lower-dimensional set (on a line in 2D, a plane in 3D), as for a body one "
-                             f"node thick; give the body two or more nodes across, or use method = 'exact'",
+                             f"lie in a lower-dimensional set (on a line in 2D, a plane in 3D) than the fine nodes; "
+                             f"keep nodes off that set (coarsening.keep) or use method = 'exact'",
                              field="coarsening.method")
         n *= 2  # the nearest coarse nodes do not span the space (e.g. all on a kept boundary line): take more
     out = sp.csr_matrix((np.concatenate([w.ravel() for _, _, w in rows]),
@@ -69,6 +72,21 @@ def linear_weights_near(coarse: np.ndarray, fine: np.ndarray, tie: float | None 
                           np.concatenate([i.ravel() for _, i, _ in rows]))), shape=(len(fine), len(coarse)))
     out.eliminate_zeros()
     return out, looked
+
+
+def _in_own_hull(coarse: np.ndarray, fine: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(coarse, fine) in the coordinates of the coarse nodes' affine hull, when that hull is of a
+    lower dimension and holds the fine nodes too (to 1e-9 of its extent); else None."""
+    centre = coarse.mean(axis=0)
+    extent = float(np.ptp(np.concatenate([coarse, fine]), axis=0).max()) or 1.0
+    _, s, Vt = np.linalg.svd(coarse - centre, full_matrices=False)
+    axes = Vt[s > 1e-9 * extent * np.sqrt(len(coarse))]
+    if len(axes) == coarse.shape[1] or len(axes) == 0:
+        return None
+    off = (fine - centre) - ((fine - centre) @ axes.T) @ axes
+    if np.abs(off).max(initial=0.0) > 1e-9 * extent:
+        return None
+    return (coarse - centre) @ axes.T, (fine - centre) @ axes.T
 
 
 def nearest(tree: cKDTree, fine: np.ndarray, n: int, tie: float) -> tuple[np.ndarray, np.ndarray, float]:
