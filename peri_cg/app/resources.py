@@ -136,6 +136,7 @@ def solve_cost(method, n0: float, nonzeros0: float, n_m: float, dim: int, m: int
 # about MATVECS products each), the smallest of K^m, K_ff scaled and unscaled by shift and invert (a
 # factorization each, about SOLVES solves in all).
 SPECTRA_FACTORIZATIONS, SPECTRA_MATVECS, SPECTRA_SOLVES = 3, 400, 120
+SPECTRA_LEVEL_FLOPS = 1.0e9  # the seven eigensolvers' set-up a level (0.1 s: 0.19-0.26 s for 3 small levels)
 
 
 def stability_estimate(method, n0: float, nonzeros0: float, dofs: list[float], dim: int) -> dict:
@@ -148,7 +149,7 @@ def stability_estimate(method, n0: float, nonzeros0: float, dofs: list[float], d
         stored = 12.0 * entries
         # a dense level is factored by PETSc's dense LU inside SLEPc (2/3 n^3), not by Cholesky
         factor = 2.0 / 3.0 * n_m**3 if m > 0 and entries >= n_m * n_m else solve["flops"]
-        flops += (SPECTRA_FACTORIZATIONS * factor + SPECTRA_MATVECS * stored / 6.0
+        flops += (SPECTRA_LEVEL_FLOPS + SPECTRA_FACTORIZATIONS * factor + SPECTRA_MATVECS * stored / 6.0
                   + SPECTRA_SOLVES * 2.0 * solve["bytes"] / 8.0)
         peak = max(peak, solve["bytes"] + 2 * stored)
     return {"stage": "stability", "bytes": peak, "seconds": flops / FLOPS_PER_SECOND}

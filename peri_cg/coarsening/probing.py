@@ -122,7 +122,7 @@ class Probing(Localized):
         row = min(n_m, np.pi ** (dim / 2) * float(radius) ** dim * dim + dim)
         fill = 8.0 if dim <= 2 else 40.0
         factor = 2500.0 * n0**1.5 if dim <= 2 else 150.0 * n0**2
-        tries = sizing.try_flops(n0) * (1 if self.radius is not None else 3)  # each with its certificate
+        tries = sizing.try_flops(n0) * (1 if self.radius is not None else sizing.SEARCH_TRIES)  # each with its certificate
         return {"bytes": 12 * (2 * n0 * row + self.nonzeros_estimate(n0, nonzeros0, n_m, dim)) + 12 * nonzeros0 * fill,
                 "flops": factor + solves * 4.0 * nonzeros0 * fill + tries}
 

@@ -9,8 +9,9 @@ import numpy as np
 from peri_cg.coarsening.exact import Exact
 
 # The fixed cost of one try of a radius (its certificate's eigenvalue solves, the Python around them), in
-# flops at app/resources.py's rate (0.25 s), measured in error_vs_runtime's rows on a small plate.
-TRY_FLOPS = 2.5e9
+# flops at app/resources.py's rate (0.3 s), measured in error_vs_runtime's rows on a small plate.
+TRY_FLOPS = 3.0e9
+SEARCH_TRIES = 4  # radii a tolerance's search tries (probing's 1e-6 on a 800-DOF plate: 1.2 and 2.2 s a level)
 
 
 def try_flops(n0: float) -> float:
@@ -52,7 +53,7 @@ def build(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
     levels 1 and 2, 10 and 17 s); P's rows and K^m's; the certificate's factorization of K_ff. A
     search for a tolerance tries about two smaller radii first (2x). A level that `dense_anyway`
     builds exact: the exact method's estimate. Each try has a fixed cost, its certificate's eigenvalue
-    solves and Python (`try_flops`: 0.25 s; a search about 3 tries, 0.4-1.3 s a level of 380 DOFs)."""
+    solves and Python (`try_flops`: 0.3 s; a search SEARCH_TRIES tries, 0.4-1.3 s a level of 380 DOFs)."""
     radius = dense(self, n0, n_m, dim)
     if radius < 0:
         return Exact().estimate(n0, nonzeros0, n_m, dim)
@@ -68,7 +69,7 @@ def build(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
     nonzeros_P = n0 * min(n_m, (2 * (radius + group) + 3) ** dim * dim)
     memory = (factorizations * 12.0 * 4.0 * patch * per_row
               + 12.0 * (2 * nonzeros_P + level_nonzeros(self, n0, nonzeros0, n_m, dim)))
-    tries = try_flops(n0) * (1 if self.radius is not None else 3)
+    tries = try_flops(n0) * (1 if self.radius is not None else SEARCH_TRIES)
     return {"bytes": memory, "flops": searched * flops + 2500.0 * n0**1.5 + 4.0 * nonzeros_P * per_row + tries}
 
 
