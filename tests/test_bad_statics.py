@@ -341,6 +341,11 @@ CATALOGUE = [
     (chain(boundary({"region": "all", "displacement": [0.001, 0.0]}), mutate("coarsening", {"levels": 0}),
            outputs(solve_levels=[0])), 0, 0, [], translated(0.001)),
     (boundary({"region": "all", "displacement": [0.0, 0.0]}), 2, 2, ["coarsening.levels", "at most 0"], None),
+    # one region in two [[boundary]] entries: the fix is a second region (the forces are reported by region)
+    (lambda s: s["boundary"].append({"region": "right", "force": [0.0, 10.0]}) or s, 2, 2,
+     ["boundary", "'right' names two conditions", "define a second [[region]]"], None),
+    (lambda s: s["region"].append({"name": "right_y", "box": [[0.85, 0.0], [1.0, 0.25]]})
+     or s["boundary"].append({"region": "right_y", "force": [0.0, 10.0]}) or s, 0, 0, [], no_warnings),
     # no displacement condition at all (was: check said ok)
     (chain(plain, boundary({"region": "right", "force": [1.0, 0.0]})), 2, 2,
      ["boundary", "no displacement condition", "rigid", "add a displacement condition"], None),

@@ -89,7 +89,11 @@ class Problem:
     def __post_init__(self):
         names = [c.name for c in self.conditions]
         if len(set(names)) != len(names):
-            raise InputError(f"boundary condition names must be unique, got {names}")
+            twice = next(name for name in names if names.count(name) > 1)
+            raise InputError(f"boundary condition names must be unique, got {names}: {twice!r} names two conditions "
+                             f"(a scene names each by its region, and reports its force under that name); give each "
+                             f"[[boundary]] entry its own region: regions may overlap, so define a second [[region]] "
+                             f"with the same shape")
         for c in self.conditions:
             if len(np.atleast_1d(c.nodes)) == 0:
                 raise InputError(f"boundary condition {c.name!r} selects no node")
