@@ -45,12 +45,10 @@ from peri_cg.errors import InputError, SingularSystem, SolverError
 from peri_cg.linalg import petsc as pp
 from peri_cg.linalg.mumps import WORKSPACE_ERRORS, WORKSPACE_RETRIES, check_mumps, mumps_factor
 from peri_cg.model import pieces
+from peri_cg.solvers import support
 from peri_cg.solvers.systems import System, in_place_system, matrix_free_system, reduced_system, singular
 
 log = logging.getLogger(__name__)
-
-
-RIGID_FREE = {1: "a translation", 2: "a translation or the rotation", 3: "a translation or a rotation"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,29 +121,8 @@ class Problem:
             self.check_held(labels, np.arange(len(labels)), self._constraints(lambda nodes: nodes)[0], "level 0")
 
     def check_held(self, labels: np.ndarray, nodes: np.ndarray, fixed: np.ndarray, where: str) -> None:
-        """InputError naming the first piece (label per node of `nodes`, level-0 indices) whose rigid
-        motion the constrained DOFs `fixed` (of these nodes, interleaved) leave free."""
-        constrained = np.zeros(len(nodes) * self.dof, dtype=bool)
-        constrained[fixed] = True
-        constrained = constrained.reshape(len(nodes), self.dof)
-        points = self.points0[nodes]
-        for piece in np.unique(labels):
-            members = np.flatnonzero(labels == piece)
-            if not pieces.pins_rigid_motion(points[members], self.dof, points.shape[1], constrained[members]):
-                held = constrained[members]
-                if held.any():  # held, but not enough: say what the conditions leave free
-                    at = np.count_nonzero(held.any(axis=1))
-                    how = (f"is held by displacement conditions at only {at} of its nodes ({np.count_nonzero(held)} "
-                           f"DOFs), which leave a rigid motion of it free ({RIGID_FREE.get(points.shape[1], '')})")
-                    where_nodes = "two nodes" if points.shape[1] == 2 else "three nodes not on one line"
-                    fix = (f"prescribe every component at {where_nodes} or more of it" if self.dof > 1
-                           else "prescribe the field at a node of it")
-                else:
-                    how, fix = "is not held by any displacement condition", "prescribe a displacement on it"
-                chosen = nodes[members]
-                raise InputError(f"{where}: piece {piece} of the body ({len(chosen)} nodes: "
-                                 f"{chosen[:12].tolist()}{' ...' if len(chosen) > 12 else ''}) {how}, so the "
-                                 f"constrained problem is singular; {fix} or remove it from the body")
+        """support.check_held with this problem's points and DOFs per node."""
+        support.check_held(labels, self.points0[nodes], nodes, self.dof, fixed, where)
 
     def nodes_to_keep(self) -> np.ndarray:
         return np.unique(np.concatenate([np.atleast_1d(c.nodes) for c in self.conditions]))
@@ -212,31 +189,6 @@ def _check_stiffness(level: Level, fixed: np.ndarray) -> None:
                              f"{nodes[:12].tolist()}{' ...' if len(nodes) > 12 else ''}); likely cause: no bond "
                              f"along those directions (a body of two nodes, nodes on one line in 2D); fix: "
                              f"prescribe those components with a Displacement condition, or widen the body")
-
-
-# A stiffness contrast (largest over smallest diagonal entry of the free DOFs) from which null pivots
-# are more likely round-off than a mechanism: the contrast bounds the condition number from below,
-# and at 1e8 the round-off of the stiff part (1e-16 of it) is 1e-8 of the soft part's stiffness.
-CONTRAST = 1e8
-
-
-def contrast_cause(error: Exception, diagonal: np.ndarray, fixed: np.ndarray) -> Exception:
-    """`error` (a singular system or block), re-worded when the free DOFs' stiffness contrast is
-    CONTRAST or more: the null pivots are then the round-off of a condition number at least that
-    large, and the fix is the contrast, not the horizon or the supports."""
-    free = np.ones(len(diagonal), dtype=bool)
-    free[fixed] = False
-    d = np.asarray(diagonal)[free]
-    if len(d) == 0 or not d.min() > 0 or d.max() / d.min() < CONTRAST:
-        return error
-    contrast = d.max() / d.min()
-    head = str(error).split("; likely cause")[0]
-    extra = {"field": "material"} if isinstance(error, InputError) else {}
-    return type(error)(f"{head}; cause: a stiffness contrast of {contrast:.1e} (largest over smallest diagonal entry "
-                       f"of K at the free DOFs), so K's condition number is at least {contrast:.1e} and its round-off "
-                       f"(about {contrast * np.finfo(float).eps:.0e} of the soft part's stiffness) makes pivots vanish, "
-                       f"not a zero-energy mechanism; fix: bring the materials' moduli within about {CONTRAST:.0e} "
-                       f"of each other (or solve level 0 only)", **extra)
 
 
 def petsc_failure(level: int, what: str, prefix: str, error) -> SolverError:
@@ -434,7 +386,7 @@ def solve(level: Level, problem: Problem, comm, prefix: str = "solve_", refineme
             refine = _system_residual(op, f, fixed, system, kind != "mumps") if system.ksp_type == "preonly" else None
             u, iterations, work = _ksp_solve(system, level.index, specific, comm, refinement_steps, refine)
     except SingularSystem as error:
-        raise contrast_cause(error, op.diagonal(), fixed) from None
+        raise support.contrast_cause(error, op.diagonal(), fixed) from None
     residual = op.extended_product(u) - f
     forces = {}
     for c in problem.conditions:
