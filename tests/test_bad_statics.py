@@ -322,6 +322,8 @@ CATALOGUE = [
     (chain(ZERO_PULL, method("localized")), 0, 0, [], zero_solution),
     (chain(ZERO_PULL, method("probing")), 0, 0, [], zero_solution),
     (chain(ZERO_PULL, method("implicit")), 0, 0, [], zero_solution),
+    (chain(ZERO_PULL, method("localized", tolerance=1e-6)), 0, 0, [], zero_solution),
+    (chain(ZERO_PULL, method("probing", tolerance=1e-6)), 0, 0, [], zero_solution),
     (chain(plain, boundary({"region": "left", "displacement": [0.0, 0.0]})), 0, 0, [], zero_solution),
     # a node clamped by its own region (was: "not held by any displacement condition"); a piece held
     # too little is refused by check as by run (the pieces of the bond graph)
