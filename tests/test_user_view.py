@@ -367,24 +367,27 @@ def test_a_cached_rerun_says_reused(tmp_path, capsys):
     scene = write_scene(tmp_path, small())
     args = ["run", scene, "--out", str(tmp_path / "out"), "--quiet"]
     first, again = cli_main_out(args, capsys), cli_main_out(args, capsys)
-    assert "hierarchy.npz" in first.split(" to ")[0], first
-    assert "hierarchy.npz" not in again.split(" to ")[0], again
+    assert "1 hierarchy.npz" in first.split(";")[0], first
+    assert "hierarchy.npz" not in again.split(";")[0], again
     assert again.endswith("; reused hierarchy.npz (same scene content, not rewritten)"), again
 
 
 def test_a_first_run_says_wrote_the_cache(tmp_path, capsys):
     scene = write_scene(tmp_path, small())
     line = cli_main_out(["run", scene, "--out", str(tmp_path / "out"), "--quiet"], capsys)
-    assert "hierarchy.npz" in line.split(" to ")[0] and "reused" not in line, line
+    assert "1 hierarchy.npz" in line.split(";")[0] and "reused" not in line, line
 
 
 @pytest.mark.parametrize("stages, files, expected", [
     ([{"name": "hierarchy_file", "ran": False, "reason": "reused /x/hierarchy.npz (same scene content, key ab)"}],
-     ["hierarchy.npz", "report.json"], "wrote report.json to d; reused hierarchy.npz (same scene content, not rewritten)"),
+     ["hierarchy.npz", "report.json"],
+     "wrote 1 file to d: 1 report.json; reused hierarchy.npz (same scene content, not rewritten)"),
     ([{"name": "hierarchy_file", "ran": True, "reason": ""}], ["hierarchy.npz", "report.json"],
-     "wrote hierarchy.npz, report.json to d"),
+     "wrote 2 files to d: 1 report.json, 1 hierarchy.npz"),
     ([{"name": "hierarchy_file", "ran": False, "reason": "not requested by the scene's outputs"}], ["report.json"],
-     "wrote report.json to d"),
+     "wrote 1 file to d: 1 report.json"),
+    ([], ["report.json", "report.md", "a.png", "dynamics/x_0.vtu", "dynamics/x_1.vtu", "x.pvd", "h.csv"],
+     "wrote 7 files to d: 1 report.json, 1 report.md, 2 .vtu, 1 .csv, 1 .png, 1 .pvd"),
 ])
 def test_closing_line(stages, files, expected):
     from peri_cg.app.cli import closing_line

@@ -239,15 +239,33 @@ def cmd_run(args) -> int:
 
 
 def closing_line(report: dict, out_dir: str) -> str:
-    """What the run wrote, and what it kept from an earlier run (a reused hierarchy.npz is not rewritten)."""
+    """How many files the run wrote, of each kind (`file_counts`; the list is report.json's `files`), and
+    what it kept from an earlier run (a reused hierarchy.npz is not rewritten)."""
     from peri_cg.files.cache import HIERARCHY_FILE
 
     stage = next((s for s in report.get("stages", []) if s["name"] == "hierarchy_file"), None)
     kept = [HIERARCHY_FILE] if (HIERARCHY_FILE in report["files"] and stage is not None and not stage["ran"]
                                 and stage["reason"].startswith("reused")) else []
     wrote = [name for name in report["files"] if name not in kept]
-    return f"wrote {', '.join(wrote)} to {out_dir}" + (
+    counts = f": {file_counts(wrote)}" if wrote else ""
+    return f"wrote {len(wrote)} file{'s' if len(wrote) != 1 else ''} to {out_dir}{counts}" + (
         f"; reused {', '.join(kept)} (same scene content, not rewritten)" if kept else "")
+
+
+NAMED = ("report.json", "report.md", "hierarchy.npz")  # a run's own files: counted by name, the others by kind
+
+
+def file_counts(names) -> str:
+    """How many files of each kind: "1 report.json, 1 report.md, 124 .vtu, 2 .png" (report.json and
+    report.md and the hierarchy by name, then the others by extension, most first; the full list is
+    report.json's `files`)."""
+    import collections
+    import os
+
+    kinds = collections.Counter(name if name in NAMED else (os.path.splitext(name)[1] or os.path.basename(name))
+                                for name in names)
+    order = sorted(kinds, key=lambda k: (k not in NAMED, NAMED.index(k) if k in NAMED else -kinds[k], k))
+    return ", ".join(f"{kinds[k]} {k}" for k in order)
 
 
 @_scene_command
