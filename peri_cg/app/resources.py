@@ -88,7 +88,8 @@ def estimates(plan, model, sizes: list[int], method, n_bonds: int | None = None,
     for m in plan.operator_levels:
         if m > 0:
             e = capped(method.estimate(n0, nonzeros0, sizes[m] * dof, dim), n0, nonzeros0, sizes[m] * dof)
-            rows.append({"stage": f"coarsen level {m}", "bytes": float(e["bytes"]), "flops": float(e["flops"])})
+            rows.append({"stage": f"coarsen level {m}", "bytes": float(e["bytes"]), "flops": float(e["flops"]),
+                         "method": method.name})
     warm = False  # numpy's LAPACK (OpenBLAS) pays its first dense call once: threads and buffers
     for m in plan.solve_levels:
         n_m = sizes[m] * dof
@@ -338,8 +339,12 @@ def _remedy(row: dict) -> tuple[str, str]:
                                             "outputs.error_vs_runtime, use fewer coarsening levels or a larger spacing")
     if stage == "stability":
         return "outputs.stability", "drop outputs.stability, use fewer coarsening levels or a larger spacing"
-    return "coarsening", ("fewer coarsening levels or fewer solve levels, a coarser localized tolerance "
-                          "(coarsening.tolerance), method = 'localized', or a larger spacing")
+    if row.get("method", "exact") == "exact":
+        return "coarsening", ("fewer coarsening levels or fewer solve levels, a coarser localized tolerance "
+                              "(coarsening.tolerance), method = 'localized', or a larger spacing")
+    return "coarsening", (f"fewer coarsening levels, or outputs.solve_levels with only the levels needed (each "
+                          f"level asked for is built), a coarser coarsening.tolerance or a smaller coarsening.radius "
+                          f"of the {row['method']} method, or a larger spacing")
 
 
 def peak_bytes(rows: list[dict]) -> float:

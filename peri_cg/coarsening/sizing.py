@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from peri_cg.coarsening.exact import Exact
+from peri_cg.coarsening.patches import CACHE_BYTES, DENSE_PATCH
 
 # The fixed cost of one try of a radius (its certificate's eigenvalue solves, the Python around them), in
 # flops at app/resources.py's rate (0.3 s), measured in error_vs_runtime's rows on a small plate.
@@ -45,12 +46,12 @@ def level_nonzeros(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> float:
 
 
 def build(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
-    """One sparse factorization per group of `group`^d level nodes (3/4 of them, and a share 1 - p/n0
-    on a body not much larger than a patch: the others reuse one), each of a patch of p = min(n0,
-    d (2^m (2 radius + group + 2))^d) DOFs: 7500 p^1.5 flops
-    (2D; 200 p^2 in 3D) with the correctors' solves, and its factor (12 B x fill 4 x the patch's
-    nonzeros) kept while the level is built (plate_distributed_2d, radius 4: 0.8 and 1.0 GB at its
-    levels 1 and 2, 10 and 17 s); P's rows and K^m's; the certificate's factorization of K_ff. A
+    """One factorization per group of `group`^d level nodes (3/4 of them, and a share 1 - p/n0 on a
+    body not much larger than a patch: the others reuse one), each of a patch of p = min(n0,
+    d (2^m (2 radius + group + 2))^d) DOFs: 7500 p^1.5 flops (2D; 200 p^2 in 3D) with the correctors'
+    solves; its factors kept up to patches.CACHE_BYTES (plate_distributed_2d, radius 4: 0.8 and 1.0 GB
+    at its levels 1 and 2, 10 and 17 s); P's rows and K^m's, twice during a search (plate_localized_2d's
+    level 1 at 1e-6: 18 GB resident); the certificate's factorization of K_ff. A
     search for a tolerance tries about two smaller radii first (2x). A level that `dense_anyway`
     builds exact: the exact method's estimate. Each try has a fixed cost, its certificate's eigenvalue
     solves and Python (`try_flops`: 0.3 s; a search SEARCH_TRIES tries, 0.4-1.3 s a level of 380 DOFs)."""
@@ -67,8 +68,12 @@ def build(self, n0: int, nonzeros0: int, n_m: int, dim: int) -> dict:
     flops = factorizations * (7500.0 * patch**1.5 if dim <= 2 else 200.0 * patch**2)
     searched = 1.0 if self.radius is not None else 2.0
     nonzeros_P = n0 * min(n_m, (2 * (radius + group) + 3) ** dim * dim)
-    memory = (factorizations * 12.0 * 4.0 * patch * per_row
-              + 12.0 * (2 * nonzeros_P + level_nonzeros(self, n0, nonzeros0, n_m, dim)))
+    # a dense patch factor up to DENSE_PATCH DOFs, a sparse one (fill 4) above; the builder keeps them up to
+    # CACHE_BYTES for reuse, plus the one in use; P (with the build's copy) and K^m, for the best try and the
+    # current one during a search
+    factor = 8.0 * patch * patch if patch <= DENSE_PATCH else 12.0 * 4.0 * patch * per_row
+    memory = (min(factorizations * factor, CACHE_BYTES) + factor
+              + searched * 12.0 * (2 * nonzeros_P + level_nonzeros(self, n0, nonzeros0, n_m, dim)))
     tries = try_flops(n0) * (1 if self.radius is not None else SEARCH_TRIES)
     return {"bytes": memory, "flops": searched * flops + 2500.0 * n0**1.5 + 4.0 * nonzeros_P * per_row + tries}
 
