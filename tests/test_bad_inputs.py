@@ -625,6 +625,21 @@ def test_a_cache_written_with_the_old_key_route_is_used(good, tmp_path):
     h.close()
 
 
+# --- refinement of a region the conditions hold --------------------------------------------------
+
+def test_refining_a_region_of_held_nodes_only_needs_no_solve(tmp_path, capsys):
+    """outputs.refine on the clamped region: every node there is retained on level 2, so its rows
+    of S are the identity and no K_ff solve runs (MUMPS refused the empty right-hand side: exit 3);
+    the refined displacements are the prescribed zeros, as on level 0."""
+    scene = copy.deepcopy(BASE)
+    scene["outputs"]["refine"] = {"region": "left", "level": 2}
+    out = tmp_path / "out"
+    got, err = run_cli(["run", write_scene(tmp_path, scene), "--out", str(out), "--quiet"], capsys)
+    assert got == 0, err
+    refine = json.loads((out / "report.json").read_text())["refine"]
+    assert refine["from_level"] == 2 and refine["nodes"] > 0 and refine["max_rel_displacement_diff"] == 0.0
+
+
 # --- resources -----------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("command", ["check", "run"])

@@ -163,12 +163,13 @@ class ExactTransfer:
         fine_dofs = np.asarray(fine_dofs)
         rows_free = np.flatnonzero(np.isin(self.free, fine_dofs))   # positions within `free`
         rows_kept = np.flatnonzero(np.isin(self.kept, fine_dofs))   # positions within `kept`
-        unit = np.zeros((len(self.free), len(rows_free)))
-        unit[rows_free, np.arange(len(rows_free))] = 1.0
-        Y = self.factor.solve(unit)                                  # columns of K_ff^-1
         S_R = np.zeros((len(fine_dofs), len(self.kept)))
         position = {dof: i for i, dof in enumerate(fine_dofs)}
-        S_R[[position[d] for d in self.free[rows_free]]] = -np.asarray(Y.T @ self.K.block(self.free, self.kept))
+        if len(rows_free):  # a region of retained DOFs only needs no solve (MUMPS refuses zero right-hand sides)
+            unit = np.zeros((len(self.free), len(rows_free)))
+            unit[rows_free, np.arange(len(rows_free))] = 1.0
+            Y = self.factor.solve(unit)                              # columns of K_ff^-1
+            S_R[[position[d] for d in self.free[rows_free]]] = -np.asarray(Y.T @ self.K.block(self.free, self.kept))
         S_R[[position[d] for d in self.kept[rows_kept]], rows_kept] = 1.0
         return S_R
 
