@@ -171,53 +171,78 @@ def coarsening(**values):
 
 
 def dynamics(**values):
+    """BASE's [dynamics] scene with these settings (None removes a key); it replaces the scene it is given."""
     return lambda s: dynamics_scene(**values)
+
+
+def case(label: str, change, words: list[str], free: float | None = None):
+    """One refused case: the scene mutation of BASE, the words its one-line message must hold, the free
+    memory the machine is taken to have (FREE unless given)."""
+    return pytest.param(change, words, free, id=label)
 
 
 REFUSED = [
     # [dynamics]: every step's displacements are kept (the histories): the steps' memory
-    (dynamics(steps=1_000_000_000, end_time=None, dt_fraction=None), ["dynamics.steps", "free memory", "1e+09 time steps"]),
-    (dynamics(steps=300_000_000, end_time=None, dt_fraction=None), ["dynamics.steps", "free memory", "fewer"]),
-    (dynamics(steps=10**12, end_time=None, dt_fraction=None), ["dynamics.steps", "stage 'dynamics'"]),
-    (dynamics(dt_fraction=1e-7), ["dynamics.dt_fraction", "free memory", "larger dynamics.dt_fraction"]),
-    (dynamics(dt_fraction=1e-9), ["dynamics.dt_fraction", "stage 'dynamics'"]),
-    (dynamics(dt_fraction=1e-6, model=[]), ["dynamics.dt_fraction", "free memory"]),
-    (dynamics(end_time=1.0e3), ["dynamics.dt_fraction", "shorter dynamics.end_time"]),
-    (dynamics(end_time=50.0, model=[]), ["dynamics.dt_fraction", "free memory"]),
-    (dynamics(dt=1e-13, dt_fraction=None), ["dynamics.dt", "free memory"]),
-    (dynamics(dt=1e-15, dt_fraction=None, integrator="newmark"), ["dynamics.dt", "stage 'dynamics'"]),
+    case("steps 1e9", dynamics(steps=1_000_000_000, end_time=None, dt_fraction=None),
+         ["dynamics.steps", "free memory", "1e+09 time steps"]),
+    case("steps 3e8", dynamics(steps=300_000_000, end_time=None, dt_fraction=None),
+         ["dynamics.steps", "free memory", "fewer"]),
+    case("steps 1e12", dynamics(steps=10**12, end_time=None, dt_fraction=None), ["dynamics.steps", "stage 'dynamics'"]),
+    case("steps 1e5 on 20,000 DOFs", then(dynamics(steps=100_000, end_time=None, dt_fraction=None),
+                                           big_body(0.005)), ["dynamics.steps", "free memory"]),
+    case("dt_fraction 1e-7", dynamics(dt_fraction=1e-7), ["dynamics.dt_fraction", "free memory",
+                                                          "larger dynamics.dt_fraction"]),
+    case("dt_fraction 1e-9", dynamics(dt_fraction=1e-9), ["dynamics.dt_fraction", "stage 'dynamics'"]),
+    case("dt_fraction 1e-6, level 0 alone", dynamics(dt_fraction=1e-6, model=[]), ["dynamics.dt_fraction",
+                                                                                   "free memory"]),
+    case("end_time 1e3", dynamics(end_time=1.0e3), ["dynamics.dt_fraction", "shorter dynamics.end_time"]),
+    case("end_time 50, level 0 alone", dynamics(end_time=50.0, model=[]), ["dynamics.dt_fraction", "free memory"]),
+    case("dt 1e-13", dynamics(dt=1e-13, dt_fraction=None), ["dynamics.dt", "free memory"]),
+    case("dt 1e-15 newmark", dynamics(dt=1e-15, dt_fraction=None, integrator="newmark"),
+         ["dynamics.dt", "stage 'dynamics'"]),
     # a body whose nodes and bonds alone do not fit (a huge horizon factor, a tiny spacing)
-    (then(big_body(0.001), mutate("horizon.factor", 100.0)), ["body", "bonds need about", "body.spacing"]),
-    (then(big_body(0.0005), mutate("horizon.factor", 30.0)), ["body", "free memory", "body.spacing"]),
-    (then(big_body(0.0002)), ["body", "free memory"]),
+    case("horizon factor 100 on 250,000 nodes", then(big_body(0.001), mutate("horizon.factor", 100.0)),
+         ["body", "bonds need about", "body.spacing"]),
+    case("horizon factor 30 on 10^6 nodes", then(big_body(0.0005), mutate("horizon.factor", 30.0)),
+         ["body", "free memory", "body.spacing"]),
+    case("6.3 million nodes", then(big_body(0.0002)), ["body", "free memory"]),
     # levels that do not fit: dense exact levels on a big body, a huge patch radius on a big body
-    (big_body(0.0025), ["coarsening", "stage 'coarsen level 1'", "method = 'localized'"]),
-    (then(big_body(0.002), coarsening(levels=1)), ["coarsening", "coarsen level 1", "free memory"]),
-    (then(big_body(0.0025), coarsening(levels=2, method="localized", radius=1000)),
-     ["coarsening", "stage 'coarsen level 1'", "free memory"]),
-    (then(big_body(0.0025), coarsening(levels=2, method="probing", radius=1000)),
-     ["coarsening", "coarsen level 1", "free memory"]),
-    (then(big_body(0.0025), coarsening(levels=1, method="localized", tolerance=1e-12, exact_when_dense=False)),
-     ["coarsening", "coarsen level 1", "free memory"]),
+    case("exact levels of 40,000 nodes", big_body(0.0025), ["coarsening", "stage 'coarsen level 1'",
+                                                            "method = 'localized'"]),
+    case("an exact level of 63,000 nodes", then(big_body(0.002), coarsening(levels=1)),
+         ["coarsening", "coarsen level 1", "free memory"]),
+    case("localized radius 1000 on 40,000 nodes", then(big_body(0.0025), coarsening(levels=2, method="localized",
+                                                                                     radius=1000)),
+         ["coarsening", "stage 'coarsen level 1'", "smaller coarsening.radius"]),
+    case("probing radius 1000 on 40,000 nodes", then(big_body(0.0025), coarsening(levels=2, method="probing",
+                                                                                   radius=1000)),
+         ["coarsening", "coarsen level 1", "probing method"]),
+    case("localized 1e-12 on 40,000 nodes", then(big_body(0.0025), coarsening(
+        levels=1, method="localized", tolerance=1e-12, exact_when_dense=False)),
+         ["coarsening", "coarsen level 1", "coarser coarsening.tolerance"]),
     # error against run time: every method's levels on a body whose own run fits
-    (then(big_body(0.005), outputs(error_vs_runtime=True)),
-     ["outputs.error_vs_runtime", "stage 'error_vs_runtime'", "drop outputs.error_vs_runtime"]),
-    (then(big_body(0.01), outputs(error_vs_runtime=True)), ["outputs.error_vs_runtime", "free memory"], 2 * GB),
-    (then(big_body(0.01), coarsening(levels=3, method="localized", radius=4), outputs(error_vs_runtime=True)),
-     ["outputs.error_vs_runtime", "fewer coarsening levels"], 3 * GB),
+    case("error_vs_runtime on 10,000 nodes", then(big_body(0.005), outputs(error_vs_runtime=True)),
+         ["outputs.error_vs_runtime", "stage 'error_vs_runtime'", "drop outputs.error_vs_runtime"]),
+    case("error_vs_runtime on 2,500 nodes, 2 GB", then(big_body(0.01), outputs(error_vs_runtime=True)),
+         ["outputs.error_vs_runtime", "free memory"], 2 * GB),
+    case("error_vs_runtime, 3 localized levels, 3 GB", then(big_body(0.01), coarsening(levels=3, method="localized",
+                                                                                        radius=4),
+                                                             outputs(error_vs_runtime=True)),
+         ["outputs.error_vs_runtime", "fewer coarsening levels"], 3 * GB),
     # the spectra: three factorizations of every level
-    (then(big_body(0.005), outputs(stability=True)), ["outputs.stability", "stage 'stability'", "drop outputs.stability"]),
-    (then(big_body(0.005), coarsening(levels=1), outputs(stability=True)), ["outputs.stability", "free memory"],
-     3 * GB),
+    case("spectra of exact levels of 10,000 nodes", then(big_body(0.005), outputs(stability=True)),
+         ["outputs.stability", "stage 'stability'", "drop outputs.stability"]),
+    case("spectra of one exact level, 3 GB", then(big_body(0.005), coarsening(levels=1), outputs(stability=True)),
+         ["outputs.stability", "free memory"], 3 * GB),
 ]
 FREE = 4 * GB   # the machine the catalogue assumes (resources.available_bytes monkeypatched), unless a case says
 
 
 @pytest.mark.parametrize("command", ["check", "run"])
-@pytest.mark.parametrize("case", range(len(REFUSED)), ids=[f"{i}" for i in range(len(REFUSED))])
-def test_a_run_that_does_not_fit_is_refused_before_any_work(tmp_path, capsys, monkeypatch, case, command):
-    change, words, free = (REFUSED[case] + (FREE,))[:3]
-    monkeypatch.setattr(resources, "available_bytes", lambda: int(free))
+@pytest.mark.parametrize("change, words, free", REFUSED)
+def test_a_run_that_does_not_fit_is_refused_before_any_work(tmp_path, capsys, monkeypatch, change, words, free,
+                                                            command):
+    monkeypatch.setattr(resources, "available_bytes", lambda: int(free or FREE))
     scene = change(copy.deepcopy(BASE))
     if "dynamics" in scene:
         scene["dynamics"] = {k: v for k, v in scene["dynamics"].items() if v is not None}

@@ -366,7 +366,8 @@ def total_seconds(rows: list[dict]) -> float:
 def format_estimates(rows: list[dict]) -> list[str]:
     """One line a stage, and the run's: its peak memory (`peak_bytes`, with the process's own) against
     the free memory, its seconds (`total_seconds`, with the start)."""
-    return ([f"  {r['stage']:<18} about {_size(r['bytes']):>9}, {r['seconds']:.2g} s" for r in rows]
+    return ([f"  {r['stage']:<18} about {_size(r['bytes']):>9}, {r['seconds']:.2g} s"
+             + (f" ({r['steps']:,} time steps)" if "steps" in r else "") for r in rows]
             + [f"  {'(all stages)':<18} peak about {_size(peak_bytes(rows))} of {_size(available_bytes() or 0)} "
                f"free, {total_seconds(rows):.2g} s with the start"])
 
