@@ -53,7 +53,7 @@ def test_exact_coarse_dynamics_equals_level_0_and_the_files_exist(bar_run):
     assert len(json.loads((out / "dynamics_error_vs_runtime.json").read_text())) == len(rows)
     with open(out / "dynamics_energy.csv") as f:
         assert {"level 0 kinetic", "level 0 strain", "level 0 work"} <= set(next(csv.reader(f)))
-    assert "| exact markovian | - | 2 |" in (out / "report.md").read_text()
+    assert "| exact | - | 2 |" in (out / "report.md").read_text()  # the scene's name (issue 22 item 7)
 
 
 def small_bar(**dynamics) -> dict:

@@ -51,15 +51,52 @@ def error_vs_runtime(rows, path: str, title: str = "") -> str:
     return path
 
 
-def _figure(rows: int, height: float = 2.4):
-    """A matplotlib (Agg) figure of `rows` stacked panels sharing x."""
+LEVEL0 = "level 0"
+LEVEL_LINES = ("-", "--", ":", "-.", (0, (5, 1, 1, 1)), (0, (3, 1, 1, 1, 1, 1)))  # by level: 0 solid, 1 dashed, ...
+LEVEL_MARKERS = "osD^v<>ph"
+
+
+def model_colours(models: Sequence[str]) -> dict:
+    """One colour per model name, fixed once from the table's order (first appearance): level 0
+    black, the others tab10's then tab20's other colours, cycled beyond. Every dynamics figure
+    takes its colours from this one mapping, so a model has the same colour in each."""
+    import matplotlib
+    from matplotlib.colors import to_hex
+
+    palette = [to_hex(c) for c in matplotlib.colormaps["tab10"].colors]
+    palette += [c for c in (to_hex(c) for c in matplotlib.colormaps["tab20"].colors) if c not in palette]
+    colours: dict = {}
+    for name in models:
+        if name not in colours:
+            colours[name] = "#000000" if name == LEVEL0 else palette[sum(k != LEVEL0 for k in colours) % len(palette)]
+    return colours
+
+
+def level_style(colour: str, level: int) -> dict:
+    """A curve's style: the model's colour, the level's line (level 0 solid and thicker)."""
+    return {"color": colour, "linestyle": LEVEL_LINES[min(level, len(LEVEL_LINES) - 1)],
+            "linewidth": 1.6 if level == 0 else 1.1}
+
+
+def _figure(rows: int, height: float = 2.4, width: float = 9.8):
+    """A matplotlib (Agg) figure of `rows` stacked panels sharing x (wide: the legend goes on the right)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(rows, 1, figsize=(7.0, 0.8 + height * rows), dpi=110, sharex=True, squeeze=False)
+    fig, axes = plt.subplots(rows, 1, figsize=(width, 0.8 + height * rows), dpi=110, sharex=True, squeeze=False)
     return plt, fig, axes[:, 0]
+
+
+def outside_legend(ax, **options):
+    """The legend to the right of `ax`, outside every panel (tight_layout leaves it the room), so it
+    covers no curve; None without labelled artists."""
+    handles, labels = ax.get_legend_handles_labels()
+    if not handles:
+        return None
+    return ax.legend(handles, labels, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
+                     fontsize=7, **options)
 
 
 def _save(plt, fig, path: str) -> str:
@@ -71,36 +108,39 @@ def _save(plt, fig, path: str) -> str:
     return path
 
 
-def dynamics_panels(times: np.ndarray, panels, path: str, ylabel: str) -> str:
-    """One panel per (title, {label: values over times}), a curve per label (level 0 solid, coarse dashed)."""
+def dynamics_panels(times: np.ndarray, panels, path: str, styles: dict, xlabel: str = "time [s]") -> str:
+    """One panel per (title, y label with its unit, {label: values over times}), a curve per label in
+    `styles[label]` (model_colours, level_style); one legend, right of the top panel."""
     plt, fig, axes = _figure(len(panels))
-    for ax, (title, curves) in zip(axes, panels):
-        for j, (label, values) in enumerate(curves.items()):
-            ax.plot(times, values, "-" if j == 0 else "--", linewidth=1.4 if j == 0 else 1.0, label=label)
+    for ax, (title, ylabel, curves) in zip(axes, panels):
+        for label, values in curves.items():
+            ax.plot(times, values, label=label, **styles.get(label, {}))
         ax.set_title(title, fontsize=9)
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
-    axes[0].legend(fontsize=7)
-    axes[-1].set_xlabel("time")
+    outside_legend(axes[0])
+    axes[-1].set_xlabel(xlabel)
     return _save(plt, fig, path)
 
 
-def dynamics_error_vs_runtime(rows, path: str, title: str = "") -> str:
-    """Trajectory error (long and short window) of every coarse model against its set-up + run seconds;
-    the level-0 run time marked. `rows`: dicts of peri_cg.dynamics.study.Row with run_seconds."""
+def dynamics_error_vs_runtime(rows, path: str, colours: dict, title: str = "") -> str:
+    """Trajectory error (long and short window) of every coarse model against its set-up + run seconds,
+    its colour `colours[row["colour"]]`, its marker by level; the level-0 run time marked. `rows`:
+    dicts of peri_cg.dynamics.study.Row with run_seconds, colour (the key in `colours`) and label (the
+    legend's: the model as the scene names it, app/stages/dynamics_files.py scene_names)."""
     plt, fig, axes = _figure(1, 3.8)
     ax = axes[0]
     for r in rows:
         if r["level"] == 0:
-            ax.axvline(r["run_seconds"], color="k", linestyle="--", linewidth=1,
+            ax.axvline(r["run_seconds"], color=colours.get(LEVEL0, "k"), linestyle="--", linewidth=1,
                        label=f"level-0 run ({r['run_seconds']:.2f} s)")
             continue
-        label = f"{r['method']} ({r['parameter']}) level {r['level']}"
-        ax.loglog([r["run_seconds"]] * 2, [max(r["error_short"], 1e-17), max(r["error_long"], 1e-17)], "o-",
-                  markersize=4, label=label)
+        errors = [e if e is not None and np.isfinite(e) else np.nan for e in (r["error_short"], r["error_long"])]
+        ax.loglog([r["run_seconds"]] * 2, [max(e, 1e-17) for e in errors], "-", color=colours.get(r.get("colour")),
+                  marker=LEVEL_MARKERS[(r["level"] - 1) % len(LEVEL_MARKERS)], markersize=4, label=r["label"])
     ax.set_xlabel("set-up + run time of the model [s]")
-    ax.set_ylabel("trajectory error at the retained DOFs\n(short and long window)")
+    ax.set_ylabel("relative trajectory error at the\nretained DOFs, short and long window [-]")
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
+    outside_legend(ax)
     return _save(plt, fig, path)

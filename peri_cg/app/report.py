@@ -315,7 +315,8 @@ def dynamics(report: dict) -> list[str]:
              "| approximation | knob | level | set-up s | s/step | memory bytes | error short | error long | "
              "energy drift |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in d["rows"]:
-        lines.append(f"| {r['method']} | {r['parameter']} | {r['level']} | {r['setup_seconds']:.3f} | "
+        lines.append(f"| {r.get('model', r['method'])} | {r.get('knob', r['parameter'])} | {r['level']} | "
+                     f"{r['setup_seconds']:.3f} | "
                      f"{r['seconds_per_step']:.2e} | {r['memory_bytes']} | {r['error_short']:.2e} | "
                      f"{r['error_long']:.2e} | {r['energy_drift']:.1e} |")
     if d.get("error_vs_runtime"):
@@ -323,6 +324,7 @@ def dynamics(report: dict) -> list[str]:
         lines += ["", "Dynamic error against run time (set-up + steps x s/step; dynamics_error_vs_runtime.json, "
                       ".png):", "", "| approximation | knob | level | run s | x level 0 | error long |",
                   "|---|---|---:|---:|---:|---:|"]
-        lines += [f"| {r['method']} | {r['parameter']} | {r['level']} | {r['run_seconds']:.3f} | "
+        lines += [f"| {r.get('model', r['method'])} | {r.get('knob', r['parameter'])} | {r['level']} | "
+                  f"{r['run_seconds']:.3f} | "
                   f"{r['run_seconds'] / level0:.2f} | {r['error_long']:.2e} |" for r in d["error_vs_runtime"]]
     return lines
