@@ -82,6 +82,7 @@ SCHEMA: dict[str, Any] = {
                   "mass": (str, False, ("lumped", "consistent")), "output_every": (int, False, None),
                   "short_window": (NUM, False, None), "history_nodes": (list, False, None),
                   "reference": (bool, False, None), "passivity_steps": (int, False, None),
+                  "step": (str, False, ("own", "common")),
                   "load": (list, False, (DRIVE := {
                       "region": ((str, dict), True, None), "direction": (list, True, None),
                       "function": (str, True, ("pulse", "ramp", "harmonic", "tabulated")),
@@ -93,7 +94,8 @@ SCHEMA: dict[str, Any] = {
                                           "parameter": (NUM, False, None), "levels": (list, False, None),
                                           "by": (str, False, ("lowest", "participation")),
                                           "start": (str, False, ("coarse", "load")),
-                                          "kind": (str, False, ("gaussian", "triangular"))})}, False),
+                                          "kind": (str, False, ("gaussian", "triangular")),
+                                          "mass": (str, False, ("consistent", "lumped"))})}, False),
 }
 
 

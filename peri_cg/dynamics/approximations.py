@@ -5,7 +5,8 @@ reduced M, K stay symmetric positive definite, the central-difference energy is 
 omega_max can only decrease: the fine step stays stable):
 
     lumped_static    not a projection: K^m with the level's aggregated lumped masses (the naive coarse model)
-    guyan            Psi empty: K^m with the Galerkin mass S^T M S
+    guyan            Psi empty: K^m with the Galerkin mass S^T M S (mass="consistent"), or its row sums
+                     (mass="lumped": diagonal, so a step is one sparse product with a sparse K^m; not a projection)
     craig_bampton    k fixed-interface modes, the lowest ("lowest") or those of largest participation
                      ||phi_j^T M_f T||^2 ("participation")
     block_krylov     k load-dependent Ritz vectors: span{K_ff^-1 M_f T, (K_ff^-1 M_f)^2 T, ...}, M_f-orthonormal,
@@ -75,17 +76,43 @@ def from_modal(model: kr.ModalModel, parameter) -> Coarse:
 def from_memory(s: kr.Split, name: str, parameter, kernels: np.ndarray | None = None, memory=None) -> Coarse:
     memory = kr.Convolution(kernels) if memory is None else memory
     system = LinearSystem(s.M_c, s.static, label=f"{s.label} {name} ({parameter})", memory=memory)
-    return Coarse(name, parameter, system, lambda x: x[s.coarse], memory.n_aux, memory.memory_bytes + s.static.nbytes)
+    return Coarse(name, parameter, system, lambda x: x[s.coarse], memory.n_aux, memory.memory_bytes + kr.nbytes(s.static))
 
 
 # -- reduced bases ----------------------------------------------------------------------------------
 def lumped_static(s: kr.Split, parameter: np.ndarray, **_) -> Coarse:
     """K^m with the level's own lumped masses `parameter` (aggregated to the retained nodes, per DOF)."""
     system = LinearSystem(np.asarray(parameter, float), s.static, label=f"{s.label} lumped static")
-    return Coarse("lumped static", "-", system, lambda x: x[s.coarse], 0, s.static.nbytes)
+    return Coarse("lumped static", "-", system, lambda x: x[s.coarse], 0, kr.nbytes(s.static) + system.M.nbytes)
 
 
-def guyan(s: kr.Split, parameter="-", **_) -> Coarse:
+GUYAN_MASSES = ("consistent", "lumped")
+
+
+def condensed_mass(s: kr.Split, mass: str = "consistent") -> np.ndarray:
+    """The condensed (Guyan) mass on the retained DOFs: S^T M S = M_c + T^T M_f T ("consistent", dense)
+    or its row sums M_c + T^T M_f T 1 ("lumped", a vector: every product of a step stays sparse)."""
+    if mass == "consistent":
+        return s.galerkin_mass()
+    if mass != "lumped":
+        raise InputError(f"Guyan mass {mass!r}: use one of {list(GUYAN_MASSES)}", field="dynamics.model.mass")
+    rows = s.M_c + s.T.T @ (s.M_f * s.T.sum(axis=1))
+    if not np.all(rows > 0):
+        raise InputError(f"{s.label}: the row-sum (lumped) Guyan mass has {int(np.sum(rows <= 0))} non-positive "
+                         f"entries (min {rows.min():.3g}): the static modes T do not reproduce constants here; "
+                         f"use mass = 'consistent'", field="dynamics.model.mass")
+    return rows
+
+
+def guyan(s: kr.Split, parameter="-", mass: str = "consistent", **_) -> Coarse:
+    """K^m with the condensed mass S^T M S, consistent (a congruence projection) or row-summed (lumped);
+    each with its own stability limit (LinearSystem.critical_step: the consistent one by its dense pencil)."""
+    if mass == "lumped":
+        M = condensed_mass(s, "lumped")
+        system = LinearSystem(M, s.static, label=f"{s.label} guyan (lumped mass)")
+        return Coarse("guyan lumped", parameter, system, lambda x: x[s.coarse] + s.T.T @ x[s.floating], 0,
+                      kr.nbytes(s.static) + M.nbytes + s.T.nbytes)
+    condensed_mass(s, mass)      # names an unknown kind
     n_f = len(s.floating)
     return from_modal(kr.ModalModel(s, np.zeros((n_f, 0)), np.zeros(0), name="guyan"), parameter)
 

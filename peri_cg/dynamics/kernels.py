@@ -37,6 +37,8 @@ The same discrete kernel in velocity form, on the increments d_k = u_{k+1} - u_k
 
 added to M_c Delta^2 u_c / dt^2 + K^m u_c (`velocity_kernel`); the windows and exponential sums of
 approximations.py approximate this kappa. Consistent masses (M_cf != 0) are not supported.
+
+K^m (`Split.static`) is dense, or scipy CSR for a sparse level (`level_split`); T is dense (n_f x n_c).
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ import scipy.sparse as sp
 from peri_cg.dynamics import spectra
 from peri_cg.dynamics.systems import DENSE_LIMIT, LinearSystem
 from peri_cg.errors import InputError
-from peri_cg.linalg.blocks import dense
+from peri_cg.linalg.blocks import block_diagonal, dense, stored_bytes
 
 
 @dataclasses.dataclass(eq=False)
@@ -98,15 +100,25 @@ def split(system: LinearSystem, coarse, static: np.ndarray | None = None, label:
     K_cc, K_cf = K[coarse][:, coarse].toarray(), K[coarse][:, floating].toarray()
     K_ff = K[floating][:, floating]
     T = -np.asarray(sp.linalg.splu(sp.csc_matrix(K_ff)).solve(K_cf.T.copy()))
-    K_m = K_cc + K_cf @ T
-    K_m = 0.5 * (K_m + K_m.T) if static is None else np.asarray(static, float)
+    if static is None:
+        K_m = K_cc + K_cf @ T
+        K_m = 0.5 * (K_m + K_m.T)
+    else:
+        K_m = static            # dense, or scipy sparse (a sparse level's block: level_split)
     return Split(system, coarse, floating, K_cc, K_cf, K_ff, K_m, T, label)
 
 
-def level_split(hierarchy, m: int, system: LinearSystem, free: np.ndarray) -> Split:
+def nbytes(A) -> int:
+    """The bytes of a dense or scipy-sparse matrix's storage."""
+    return stored_bytes(A)
+
+
+def level_split(hierarchy, m: int, system: LinearSystem, free: np.ndarray, densify: bool = False) -> Split:
     """The split of level 0's `system` (its `free` DOFs of level 0) kept by level m of a static
-    `hierarchy`; its static part is the level's operator K^m. The constrained level-0 nodes must be
-    retained on level m (pass them in coarsen's `keep`)."""
+    `hierarchy`; its static part is the level's operator K^m, kept sparse (scipy CSR) when the level
+    stores it sparse (localized, probed or any sparse operator: the models step with sparse products)
+    unless `densify`. The constrained level-0 nodes must be retained on level m (pass them in
+    coarsen's `keep`)."""
     level = hierarchy[m]
     retained = level.dofs()
     level0_dofs = (level.dof * level.nodes[:, None] + np.arange(level.dof)).ravel()
@@ -115,7 +127,12 @@ def level_split(hierarchy, m: int, system: LinearSystem, free: np.ndarray) -> Sp
     constrained0 = np.setdiff1d(np.arange(hierarchy.levels[0].n_dofs), free)
     if not np.isin(constrained0, level0_dofs).all():
         raise InputError(f"level {m} does not retain every constrained node: list them in coarsen's 'keep'")
-    static = level.operator.dense_block(retained[is_free], retained[is_free])
+    rows = retained[is_free]
+    operator = level.operator
+    if operator.stored and not densify:     # the level's own storage: sparse for a sparse level
+        static = operator.block(rows, rows).array
+    else:
+        static = operator.dense_block(rows, rows)
     return split(system, positions[is_free], static, label=f"level {m}")
 
 
@@ -156,7 +173,7 @@ class ModalModel:
     def system(self) -> LinearSystem:
         s, G, k = self.split, self.G, self.n_aux
         M = np.block([[s.galerkin_mass(), G.T], [G, np.eye(k)]])
-        K = la.block_diag(s.static, np.diag(self.omega2))
+        K = block_diagonal(s.static, self.omega2)   # a sparse level's K^m stays sparse
         C = None
         if self.damping is not None:
             P = np.hstack([G, np.eye(k)])
@@ -174,8 +191,8 @@ class ModalModel:
         return np.concatenate([u_c, self.Psi.T @ (self.split.M_f * (u_f - self.split.T @ u_c))])
 
     def memory_bytes(self) -> int:
-        r = self.split.n_c + self.n_aux
-        return 8 * r * r * (2 if self.damping is None else 3)
+        r = self.split.n_c + self.n_aux     # the dense mass (and damping), K^m as stored, and Omega^2
+        return 8 * r * r * (1 if self.damping is None else 2) + nbytes(self.split.static) + 8 * self.n_aux
 
 
 def exact_markovian(s: Split) -> ModalModel:

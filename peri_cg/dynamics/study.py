@@ -1,7 +1,11 @@
 """Error against run time of coarse dynamic models: rows for a table, level-0 integration the reference.
 
 For a fine `LinearSystem` (free DOFs of level 0) with a load and a split (kernels.py), every model is
-run with the same integrator and step as level 0 and measured:
+run with the same integrator as level 0, at level 0's step (`step = "common"`) or at its own
+(`step = "own"`: `fraction` times the model's own limit, 2 / omega_max of its M, K for second order,
+2 / lambda_max for first order; a memory model, whose limit is not an eigenvalue, and a model whose
+limit is level 0's to 1e-9 run at level 0's step), its observed coordinates (and energies) resampled by
+linear interpolation in time to level 0's times, and measured:
 
     error_short, error_long   max_{n dt <= T} ||u_c,n - u_c,n^0|| / max_{n dt <= T} ||u_c,n^0||  (the retained
                               DOFs), T the short and the long window
@@ -9,9 +13,14 @@ run with the same integrator and step as level 0 and measured:
                               discrete energy identity of the run (round-off for a conforming model)
     energy_loss               (dissipated + absorbed) / work at the end: what the model's damping or memory holds
     setup_seconds             building the model (with the eigenpairs it needs, when it needs them)
-    seconds_per_step          a run without energy bookkeeping, divided by the steps (best of 3)
+    seconds_per_step          a run without energy bookkeeping, divided by its own steps (best of 3)
     memory_bytes              the model's operators and history
     critical_step             the model's own 2 / omega_max (NaN for memory models, whose limit is not an eigenvalue)
+    dt, steps                 the model's step and its steps to level 0's end time
+    seconds_per_time          the run's seconds per unit of simulated time (what a coarse model must save)
+    cost_ratio                seconds_per_time / level 0's
+    shared_setup_seconds      an eigendecomposition shared by several models of a level (charged once:
+                              not in setup_seconds, shown here on every row that uses it)
 """
 from __future__ import annotations
 
@@ -29,6 +38,9 @@ from peri_cg.dynamics.systems import LinearSystem
 
 COLUMNS = ("method", "parameter", "level", "n_aux", "setup_seconds", "seconds_per_step", "memory_bytes",
            "error_short", "error_long", "energy_drift", "energy_loss", "critical_step")
+PAY_COLUMNS = ("method", "parameter", "level", "dt", "steps", "setup_seconds", "shared_setup_seconds",
+               "seconds_per_time", "cost_ratio", "memory_bytes", "error_short", "error_long")
+SAME_STEP = 1e-9      # a limit within this of level 0's: run at level 0's step (the same comparison times)
 
 
 @dataclasses.dataclass
@@ -45,6 +57,11 @@ class Row:
     energy_drift: float
     energy_loss: float
     critical_step: float = float("nan")
+    dt: float = float("nan")
+    steps: int = 0
+    seconds_per_time: float = float("nan")
+    cost_ratio: float = float("nan")
+    shared_setup_seconds: float = 0.0
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -56,6 +73,19 @@ def trajectory_error(observed: np.ndarray, reference: np.ndarray, upto: int) -> 
     diff = np.linalg.norm(observed[:upto] - reference[:upto], axis=1)
     scale = np.linalg.norm(reference[:upto], axis=1).max()
     return float(diff.max() / scale) if scale > 0 else float("nan")
+
+
+def resample(history: History, times: np.ndarray) -> History:
+    """`history` (observed and energies) at `times` by linear interpolation in time (the identity on
+    its own times); energies are given at times[1:] as integrators record them."""
+    if len(history.times) == len(times) and np.allclose(history.times, times, rtol=0, atol=1e-12 * times[-1]):
+        return history
+    x = np.clip(times / history.times[1], 0, len(history.times) - 1)       # uniform steps of history.times[1]
+    i = np.minimum(np.floor(x).astype(int), len(history.times) - 2)
+    w = (x - i)[:, None]
+    observed = (1 - w) * history.observed[i] + w * history.observed[i + 1]
+    energy = {k: np.interp(times[1:], history.times[1:], v) for k, v in history.energy.items()}
+    return History(np.asarray(times, float), observed, energy)
 
 
 def energy_loss(history: History) -> float:
@@ -76,42 +106,78 @@ class Runner:
     reference: History | None = None
 
     repeats: int = 3
-    last: History | None = None      # the run with energies of the latest row (for files and plots)
+    last: History | None = None      # the run with energies of the latest row, at level 0's times (files, plots)
+    step: str = "common"             # "own": each model at `fraction` times its own limit; "common": level 0's dt
+    fraction: float | None = None    # dt / level 0's limit (own steps); None: taken from the level-0 system
+    seconds_per_time0: float | None = None   # level 0's (cost_ratio); set by level0()
+    native: History | None = None    # the latest row's run with energies at its own step
+    integrator_of: object = None     # the latest row's integrator (its own dt)
 
-    def timed(self, system: LinearSystem, load: Load) -> tuple[History, float]:
+    def limit(self, system: LinearSystem) -> float:
+        """The system's stability limit for this integrator's order (NaN for a memory model)."""
+        if system.memory is not None:
+            return float("nan")
+        return system.critical_step() if self.integrator.order == 2 else system.first_order_limit()
+
+    def model_step(self, system: LinearSystem) -> float:
+        """The step a model runs at (the module docstring): level 0's, or `fraction` of its own limit."""
+        dt0 = self.integrator.dt
+        limit = self.limit(system)
+        if self.step != "own" or not np.isfinite(limit):
+            return dt0
+        dt = self.fraction * limit
+        return dt0 if abs(dt / dt0 - 1.0) <= SAME_STEP else dt
+
+    def timed(self, system: LinearSystem, load: Load, integrator=None, steps: int | None = None):
         """A run without energies, and its seconds per step (the best of `repeats` runs)."""
+        integrator, steps = integrator or self.integrator, steps or self.steps
         best = np.inf
         for _ in range(self.repeats):
             t0 = time.perf_counter()
-            history = self.integrator.run(system, load, self.steps, energies=False)
+            history = integrator.run(system, load, steps, energies=False)
             best = min(best, time.perf_counter() - t0)
-        return history, best / self.steps
+        return history, best / steps
 
     def row(self, method: str, parameter, system: LinearSystem, load: Load, setup: float, n_aux: int,
-            memory_bytes: int, level: int) -> Row:
-        history, per_step = self.timed(system, load)
-        energies = self.last = self.integrator.run(system, load, self.steps)
+            memory_bytes: int, level: int, shared: float = 0.0) -> Row:
+        dt0, end = self.integrator.dt, self.steps * self.integrator.dt
+        dt = self.model_step(system)
+        integrator = self.integrator if dt == dt0 else type(self.integrator)(dt)
+        steps = self.steps if dt == dt0 else int(np.ceil(end / dt - 1e-9))
+        self.integrator_of = integrator
+        history, per_step = self.timed(system, load, integrator, steps)
+        energies = self.native = integrator.run(system, load, steps)
+        times = dt0 * np.arange(self.steps + 1)
+        history, self.last = resample(history, times), resample(energies, times)
         ref = history.observed if self.reference is None else self.reference.observed
         limit = system.critical_step() if system.memory is None and self.integrator.order == 2 else float("nan")
+        per_time = per_step / dt
+        if self.seconds_per_time0 is None:
+            self.seconds_per_time0 = per_time
         return Row(method, parameter, level, n_aux, setup, per_step, memory_bytes,
                    trajectory_error(history.observed, ref, self.short + 1),
                    trajectory_error(history.observed, ref, self.steps + 1), energies.drift(), energy_loss(energies),
-                   limit)
+                   limit, dt, steps, per_time, per_time / self.seconds_per_time0, shared)
 
     def level0(self, system: LinearSystem, coarse: np.ndarray) -> Row:
         """The reference row: level 0 observed at the retained DOFs."""
         system.observed = coarse
+        if self.fraction is None:
+            self.fraction = self.integrator.dt / self.limit(system)
         self.reference, _ = self.timed(system, self.load)
         K = system.K
         memory = int(getattr(K, "data", K).nbytes + getattr(K, "indices", np.zeros(0)).nbytes + system.M.nbytes)
+        self.seconds_per_time0 = None
         return self.row("level 0", "-", system, self.load, 0.0, 0, memory, 0)
 
-    def coarse(self, build: Callable[[], ap.Coarse], extra_setup: float = 0.0) -> Row:
+    def coarse(self, build: Callable[[], ap.Coarse], extra_setup: float = 0.0, shared: float = 0.0) -> Row:
+        """A coarse model's row: `extra_setup` seconds are charged to it, `shared` seconds (a decomposition
+        several models use) are shown apart, in shared_setup_seconds."""
         t0 = time.perf_counter()
         model = build()
         setup = time.perf_counter() - t0 + extra_setup
         return self.row(model.name, model.parameter, model.system, model.load(self.load), setup, model.n_aux,
-                        model.memory_bytes, self.level)
+                        model.memory_bytes, self.level, shared)
 
     def oracle(self, s: kr.Split, dt: float) -> Row:
         t0 = time.perf_counter()
@@ -129,9 +195,9 @@ def timed_spectrum(s: kr.Split):
 
 
 def cheapest(rows: list[Row], tolerance: float, key: str = "error_long") -> Row | None:
-    """The row of least time per step (coarse rows only) with `key` below `tolerance`."""
+    """The row of least time per simulated time (coarse rows only) with `key` below `tolerance`."""
     fits = [r for r in rows if r.level > 0 and getattr(r, key) <= tolerance]
-    return min(fits, key=lambda r: r.seconds_per_step) if fits else None
+    return min(fits, key=lambda r: r.seconds_per_time) if fits else None
 
 
 def markdown(rows: list[Row], columns=COLUMNS) -> str:

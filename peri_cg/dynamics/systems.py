@@ -63,8 +63,13 @@ class LinearSystem:
             if self.n <= DENSE_LIMIT:
                 self._lambda_max = float(la.eigvalsh(self.stiffness_dense(), self.mass_matrix(),
                                                      subset_by_index=[self.n - 1, self.n - 1])[0])
-            else:
+            elif self.lumped:
                 self._lambda_max = spectra.lambda_max(self.K, self.M)
+            else:  # a dense (condensed) mass above DENSE_LIMIT: Lanczos on K x = lambda M x (M factored)
+                import scipy.sparse.linalg as sla
+
+                self._lambda_max = float(sla.eigsh(self.K, k=1, M=self.mass_matrix(), which="LA",
+                                                   tol=1e-10)[0][0])
         return self._lambda_max
 
     def critical_step(self) -> float:

@@ -6,6 +6,8 @@ level-operator types (linalg/local.py) that looks at which they are.
                             (or dense), sparse LU above
     lu_solver(A)            x = A^-1 b of a fixed square matrix: sparse LU or dense LU
     dense(A)                A as an ndarray
+    block_diagonal(A, d)    [[A, 0], [0, diag(d)]], A's kind (a sparse K^m stays sparse: dynamics)
+    stored_bytes(A)         the bytes of A's storage (values, and the CSR indices of a sparse one)
     principal_block(A, i)   A[i][:, i], same kind
     to_arrays(A), from_arrays(arrays, prefix)  a stored matrix as named arrays (CSR parts, or one
                             array) and back (files/cache.py)
@@ -79,6 +81,18 @@ def lu_solver(A):
 
 def dense(A) -> np.ndarray:
     return A.toarray() if sp.issparse(A) else np.asarray(A)
+
+
+def block_diagonal(A, d: np.ndarray):
+    if sp.issparse(A):
+        return sp.block_diag([A, sp.diags(d)], format="csr") if len(d) else sp.csr_matrix(A)
+    import scipy.linalg as la
+
+    return la.block_diag(np.asarray(A), np.diag(d))
+
+
+def stored_bytes(A) -> int:
+    return int(sum(np.asarray(v).nbytes for key, v in to_arrays(A).items() if key != "K_shape"))
 
 
 def principal_block(A, index: np.ndarray):

@@ -5,7 +5,10 @@ make_plan (app/plan.py) and returns the plan's `dynamics` settings (None without
 needs the step or the level is checked here again once they are known. The stage builds the
 level-0 system on the free DOFs (the [[boundary]] displacement DOFs held at zero, the [[dynamics.prescribed]] DOFs
 moving as prescribed), its loads, and runs level 0 (the reference) and every [[dynamics.model]] on
-each of its levels through peri_cg.dynamics.study.Runner, with the same integrator and step. Each
+each of its levels through peri_cg.dynamics.study.Runner, with the same integrator, each model at its
+own step (`dynamics.step = "own"`, the default: dt_fraction times its own limit, level 0's for memory
+models; study.py) or at level 0's (`"common"`), resampled to level 0's times. The fixed-interface
+decomposition shared by a level's models is charged once (shared_setup_seconds). Each
 run is checked: its energy balance holds to round-off (central differences, Newmark, Crank-Nicolson:
 else an error naming the model, its approximation and knob) or within DRIFT_WARN (the Euler schemes:
 else a warning with the number), and for second order each coarse model's free vibration, by the
@@ -65,9 +68,18 @@ def step_and_count(context: Context, system) -> tuple[float, int, int, float, st
 LABELS = {"damped_bath": "damped bath", "sharp_cut": "sharp cut"}
 
 
+def own_modes(spec: dict, n_floating: int) -> bool:
+    """Craig-Bampton's k lowest modes (k < the floating DOFs): computed by the model itself (SLEPc
+    shift-and-invert, kernels.modes), not taken from the level's shared decomposition."""
+    options = spec["options"]
+    return (spec["approximation"] == "craig_bampton" and options.get("by", "lowest") == "lowest"
+            and spec["parameter"] < n_floating)
+
+
 def builder(error, s, m: int, spec: dict, dt: float, steps: int, load, spectra: dict, hierarchy, free):
-    """(build() of the model, extra set-up seconds): the eigenpairs are computed once per level.
-    The knob is checked against the level (its floating DOFs) and the step first."""
+    """(build() of the model, shared set-up seconds): the eigenpairs every mode-using model needs are
+    computed once per level and shown as shared (not charged to each model); Craig-Bampton's k lowest
+    modes are its own k (own_modes). The knob is checked against the level (its floating DOFs) and the step first."""
     from peri_cg.dynamics import approximations as ap
     from peri_cg.dynamics import kernels as kr
 
@@ -75,6 +87,11 @@ def builder(error, s, m: int, spec: dict, dt: float, steps: int, load, spectra: 
     if KNOBS.get(name, ("",))[0] == "count":  # as check_counts did, now on the split itself
         check_count(error, spec, m, len(s.floating))
     extra = 0.0
+    if own_modes(spec, len(s.floating)):
+        def build():
+            spectrum = kr.modes(s, parameter, method="slepc")
+            return ap.make(name, s, parameter, spectrum=spectrum, by="lowest")
+        return build, 0.0
     if name in SPECTRAL:
         if s.label not in spectra:
             t0 = time.perf_counter()
@@ -187,7 +204,8 @@ def run_dynamics(context: Context) -> None:
     system, free, load = level0_system(context)
     dt, steps, short, limit, rule = step_and_count(context, system)
     integrator = integrators.make(settings["integrator"], dt)
-    runner = Runner(integrator, load, steps, short, level=0)
+    pace = dict(step=settings.get("step", "own"), fraction=dt / limit)
+    runner = Runner(integrator, load, steps, short, level=0, **pace)
     rows = [runner.level0(system, np.arange(system.n))]
     scale = {"ratio": dt / limit}
     check_energy(context, "dynamics", "level 0", rows[0], runner.last, "; check the units and dt", scale)
@@ -202,20 +220,23 @@ def run_dynamics(context: Context) -> None:
     spectra: dict = {}
     for m in sorted({m for spec in settings["models"] for m in spec["levels"]}):
         s = kr.level_split(hierarchy, m, system, free)
-        level_runner = Runner(integrator, load, steps, short, level=m,
-                              reference=History(reference.times, reference.observed[:, s.coarse]))
+        level_runner = Runner(integrator, load, steps, short, level=m, seconds_per_time0=rows[0].seconds_per_time,
+                              reference=History(reference.times, reference.observed[:, s.coarse]), **pace)
         for spec in (spec for spec in settings["models"] if m in spec["levels"]):
             spec = dict(spec, passivity_steps=settings.get("passivity_steps", 2000))
-            build, extra = builder(field_error(context), s, m, spec, dt, steps, load, spectra, hierarchy, free)
+            build, shared = builder(field_error(context), s, m, spec, dt, steps, load, spectra, hierarchy, free)
             built = []
-            row = level_runner.coarse(lambda: built.append(build()) or built[-1], extra)
+            row = level_runner.coarse(lambda: built.append(build()) or built[-1], shared=shared)
             history = level_runner.last
-            check_model(context, spec, row, built[-1], integrator, history, scale)
+            check_model(context, spec, row, built[-1], level_runner.integrator_of, history,
+                        dict(scale, ratio=row.dt / limit))
             if spec["approximation"] == "exact" and not exact_level(hierarchy, m):
                 context.warn(approximate_exact(context, spec, m, row))
             rows.append(row)
             series.append((f"{row.method} ({row.parameter}) level {m}", m, s.coarse, history))
+    shared = {label: seconds for label, (_, seconds) in spectra.items()}
     context.dynamics = {"integrator": settings["integrator"], "dt": dt, "steps": steps, "end_time": steps * dt,
+                        "step": pace["step"], "dt_fraction": pace["fraction"], "shared_setup_seconds": shared,
                         "short_window_steps": short, "limit": limit, "limit_rule": rule,
                         "stable_at_any_step": settings["integrator"] not in EXPLICIT,
                         "free_dofs": int(system.n), "rows": [r.as_dict() for r in rows]}

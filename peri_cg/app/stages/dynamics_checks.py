@@ -23,7 +23,8 @@ FUNCTIONS = {"pulse": ("amplitude", "centre", "width"), "ramp": ("amplitude", "d
              "harmonic": ("amplitude", "frequency"), "tabulated": ("times", "values")}
 FIRST_ORDER = ("forward_euler", "backward_euler", "crank_nicolson")
 EXPLICIT = ("central_difference", "forward_euler")
-OPTIONS = {"by": "craig_bampton", "start": "block_krylov", "kind": "window"}
+OPTIONS = {"by": "craig_bampton", "start": "block_krylov", "kind": "window", "mass": "guyan"}
+STEPS = ("own", "common")   # each model at its own step, or all at level 0's
 MAX_FRACTION = 1e6    # an implicit step beyond 1e6 limits: M vanishes from M + dt^2 K / 4 in round-off
 # The knob of each approximation: what it is and what it counts (docs/scenes.md [dynamics]).
 KNOBS = {"craig_bampton": ("count", "fixed-interface modes"), "block_krylov": ("count", "Ritz vectors"),
@@ -48,8 +49,13 @@ def read(scene, levels: int, outputs: dict) -> dict | None:
         raise error("integrator", f"{integrator!r} is {'first' if integrator in FIRST_ORDER else 'second'} order "
                                   f"in time, but the scene's law is {law!r}; use one of {list(fits)}")
     if table.get("mass", "lumped") == "consistent":
-        raise error("mass", "a consistent mass is not supported: the coarse dynamic models need a lumped mass "
-                            "(M_cf = 0, docs/dynamics.md); use mass = 'lumped'")
+        raise error("mass", "level 0 has no consistent mass: a peridynamic body's masses are its nodal rho V (no "
+                            "shape functions couple nodes; hierarchy.mass(0, 'consistent') is the lumped one), and the "
+                            "exact coarse models need M_cf = 0 (docs/dynamics.md section 1); use mass = 'lumped', and "
+                            "for a consistent condensed mass on a coarse level a guyan model with mass = 'consistent'")
+    if table.get("step", "own") not in STEPS:
+        raise error("step", f"{table['step']!r}: use 'own' (each model at dt_fraction of its own limit) or "
+                            f"'common' (every model at level 0's dt)")
     if "dt" in table and "dt_fraction" in table:
         raise error("dt", "give dt or dt_fraction, not both")
     fraction = table.get("dt_fraction", None if "dt" in table else 0.5)
