@@ -97,7 +97,7 @@ def test_every_axis_of_a_solids_figures_has_its_unit(bar):
     assert set(FIGURES) <= set(figures)
     for name in FIGURES:
         shown = figures[name]
-        assert shown["xlabels"] and all(label.endswith("[s]") for label in shown["xlabels"]), (name, shown)
+        assert shown["xlabels"] and all(re.search(r"\[s(/s)?\]$", label) for label in shown["xlabels"]), (name, shown)
         assert all(re.search(r"\[(m|J|-)\]$", label) for label in shown["ylabels"]), (name, shown["ylabels"])
     assert set(figures["dynamics_history.png"]["ylabels"]) == {"u_x [m]"}
     assert set(figures["dynamics_energy.png"]["ylabels"]) == {"energy [J]"}
@@ -124,7 +124,7 @@ def test_one_colour_per_model_in_every_figure(bar):
     colour = {}
     for name in FIGURES:
         for label, c in figures[name]["colours"].items():
-            if label.startswith("level-0 run"):
+            if label.startswith("level 0 ("):  # level 0's run time, marked in the error figure
                 label = "level 0"
             colour.setdefault(model_of(label), set()).add(c)
     assert all(len(c) == 1 for c in colour.values()), colour
@@ -198,3 +198,25 @@ def test_a_heat_scene_writes_temperature(tmp_path, monkeypatch):
     history = figures["dynamics_history.png"]
     assert set(history["ylabels"]) == {"temperature"} and history["xlabels"] == ["time [s]"]
     assert not any("displacement" in label or "[J]" in label for label in figures["dynamics_energy.png"]["ylabels"])
+
+
+def test_the_error_figure_and_run_seconds_read_the_columns_that_exist(tmp_path, monkeypatch):
+    """A table without seconds per simulated time (every model at level 0's step) draws one panel,
+    with it two; run seconds from a model's own steps where the row has them, else the run's."""
+    from peri_cg.app.stages.dynamics_files import run_seconds
+
+    info = {"steps": 100, "end_time": 1e-3}
+    old = {"level": 1, "setup_seconds": 1.0, "seconds_per_step": 0.01, "error_short": 1e-3, "error_long": 1e-2,
+           "label": "guyan level 1", "colour": "guyan"}
+    new = dict(old, steps=10, seconds_per_time=100.0)
+    assert run_seconds(old, info) == pytest.approx(2.0) and run_seconds(new, info) == pytest.approx(1.1)
+    assert run_seconds({"setup_seconds": 1.0, "seconds_per_step": None, "seconds_per_time": 1e3}, info) == 2.0
+    panels = {}
+    monkeypatch.setattr(plot, "_save", lambda plt, fig, path: panels.__setitem__(path, len(fig.axes)) or
+                        plt.close(fig))
+    level0 = {"level": 0, "setup_seconds": 0.0, "seconds_per_step": 0.001, "label": "level 0", "colour": "level 0"}
+    colours = plot.model_colours(["level 0", "guyan"])
+    for name, rows in (("old", [level0, old]), ("new", [dict(level0, steps=100, seconds_per_time=100.0), new])):
+        rows = [dict(r, run_seconds=run_seconds(r, info)) for r in rows]
+        plot.dynamics_error_vs_runtime(rows, str(tmp_path / name), colours)
+    assert panels == {str(tmp_path / "old"): 1, str(tmp_path / "new"): 2}

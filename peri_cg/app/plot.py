@@ -78,14 +78,14 @@ def level_style(colour: str, level: int) -> dict:
             "linewidth": 1.6 if level == 0 else 1.1}
 
 
-def _figure(rows: int, height: float = 2.4, width: float = 9.8):
+def _figure(rows: int, height: float = 2.4, width: float = 9.8, sharex: bool = True):
     """A matplotlib (Agg) figure of `rows` stacked panels sharing x (wide: the legend goes on the right)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(rows, 1, figsize=(width, 0.8 + height * rows), dpi=110, sharex=True, squeeze=False)
+    fig, axes = plt.subplots(rows, 1, figsize=(width, 0.8 + height * rows), dpi=110, sharex=sharex, squeeze=False)
     return plt, fig, axes[:, 0]
 
 
@@ -123,24 +123,49 @@ def dynamics_panels(times: np.ndarray, panels, path: str, styles: dict, xlabel: 
     return _save(plt, fig, path)
 
 
+def decade_ticks(ax) -> None:
+    """A log x axis labelled in plain numbers (matplotlib's default labels minor ticks in scientific
+    notation, which overlap): its powers of ten, and its 2s and 5s where it spans under three decades
+    (every minor tick where it spans less than one)."""
+    from matplotlib.ticker import FuncFormatter
+
+    lo, hi = ax.get_xlim()
+    decades = np.log10(hi / lo) if lo > 0 else 3.0
+    shown = (2, 5) if decades < 3 else ()
+
+    def minor(v, _):
+        mantissa = round(v / 10 ** np.floor(np.log10(v)), 6) if v > 0 else 0
+        return f"{v:g}" if decades < 1 or mantissa in shown else ""
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(FuncFormatter(minor))
+    ax.tick_params(axis="x", which="minor", labelsize=7)
+
+
+COSTS = (("run_seconds", "set-up + run time of the model [s]"),
+         ("seconds_per_time", "run time per simulated time [s/s]"))  # the second where the table has it
+
+
 def dynamics_error_vs_runtime(rows, path: str, colours: dict, title: str = "") -> str:
-    """Trajectory error (long and short window) of every coarse model against its set-up + run seconds,
-    its colour `colours[row["colour"]]`, its marker by level; the level-0 run time marked. `rows`:
-    dicts of peri_cg.dynamics.study.Row with run_seconds, colour (the key in `colours`) and label (the
+    """Trajectory error (long and short window) of every coarse model against its set-up + run seconds
+    and, where every row has it, its seconds per simulated time (a panel each); its colour
+    `colours[row["colour"]]`, its marker by level; level 0's marked. `rows`: dicts of
+    peri_cg.dynamics.study.Row with run_seconds, colour (the key in `colours`) and label (the
     legend's: the model as the scene names it, app/stages/dynamics_files.py scene_names)."""
-    plt, fig, axes = _figure(1, 3.8)
-    ax = axes[0]
-    for r in rows:
-        if r["level"] == 0:
-            ax.axvline(r["run_seconds"], color=colours.get(LEVEL0, "k"), linestyle="--", linewidth=1,
-                       label=f"level-0 run ({r['run_seconds']:.2f} s)")
-            continue
-        errors = [e if e is not None and np.isfinite(e) else np.nan for e in (r["error_short"], r["error_long"])]
-        ax.loglog([r["run_seconds"]] * 2, [max(e, 1e-17) for e in errors], "-", color=colours.get(r.get("colour")),
-                  marker=LEVEL_MARKERS[(r["level"] - 1) % len(LEVEL_MARKERS)], markersize=4, label=r["label"])
-    ax.set_xlabel("set-up + run time of the model [s]")
-    ax.set_ylabel("relative trajectory error at the\nretained DOFs, short and long window [-]")
-    ax.set_title(title)
-    ax.grid(True, which="both", alpha=0.3)
-    outside_legend(ax)
+    costs = [(key, text) for key, text in COSTS if all(np.isfinite(r.get(key, np.nan)) for r in rows)]
+    plt, fig, axes = _figure(len(costs), 3.8, sharex=False)
+    for ax, (key, text) in zip(axes, costs):
+        for r in rows:
+            if r["level"] == 0:
+                ax.axvline(r[key], color=colours.get(LEVEL0, "k"), linestyle="--", linewidth=1,
+                           label=f"level 0 ({r[key]:.3g} {text.rsplit('[', 1)[1][:-1]})")
+                continue
+            errors = [e if e is not None and np.isfinite(e) else np.nan for e in (r["error_short"], r["error_long"])]
+            ax.loglog([r[key]] * 2, [max(e, 1e-17) for e in errors], "-", color=colours.get(r.get("colour")),
+                      marker=LEVEL_MARKERS[(r["level"] - 1) % len(LEVEL_MARKERS)], markersize=4, label=r["label"])
+        decade_ticks(ax)
+        ax.set_xlabel(text)
+        ax.set_ylabel("relative trajectory error at the\nretained DOFs, short and long window [-]")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_title(title)
+    outside_legend(axes[0])
     return _save(plt, fig, path)
