@@ -195,6 +195,8 @@ def test_a_heat_scene_writes_temperature(tmp_path, monkeypatch):
     vtu = next(name for name in report["files"] if name.endswith(".vtu"))
     arrays = {a.get("Name") for a in ET.parse(tmp_path / vtu).iter("DataArray")}
     assert "temperature" in arrays and "displacement" not in arrays, arrays
+    header = (tmp_path / "dynamics_history.csv").read_text().splitlines()[0]
+    assert header.endswith('temperature"') and " u0" not in header, header
     history = figures["dynamics_history.png"]
     assert set(history["ylabels"]) == {"temperature"} and history["xlabels"] == ["time [s]"]
     assert not any("displacement" in label or "[J]" in label for label in figures["dynamics_energy.png"]["ylabels"])

@@ -178,7 +178,8 @@ def write_outputs(context: Context, series: list, free: np.ndarray, watched: np.
             for a in range(model.dof):
                 fields[(label, int(node), a)] = trajectory[:, i, a]
     write_csv(context, "dynamics_history.csv", times,
-              {f"{label} node {node} u{a}": v for (label, node, a), v in fields.items()})
+              {f"{label} node {node} {f'u{a}' if field == 'displacement' else field}": v
+               for (label, node, a), v in fields.items()})
     panels = []
     for node in watched:
         for a in range(model.dof):
