@@ -251,7 +251,7 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
     per_step0 = STEP_SECONDS + 2.0 * nonzeros0 / SPARSE_RATE
     seconds = steps * (7 * per_step0 + ENERGY_STEP_SECONDS)
     history = lambda n: (steps + 1.0) * 8.0 * n + 40.0 * steps  # noqa: E731  (observed, energies)
-    held, largest, series = history(n0), 0.0, 1
+    held, largest, series, biggest = history(n0), 0.0, 1, None
     for m in sorted({m for spec in settings["models"] for m in spec["levels"]}):
         n_c = sizes[m] * dof
         n_f = max(n0 - n_c, 0)
@@ -265,7 +265,9 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
             per_step = STEP_SECONDS + 4.0 * n_s * n_s / DENSE_RATE
             seconds += (4 * steps + passive) * per_step + steps * ENERGY_STEP_SECONDS + 8.0 * n_s**3 / DENSE_RATE
             held += history(n_c)
-            largest = max(largest, 3 * 8.0 * n_s * n_s + 8.0 * n_c * n_f)
+            model_bytes = 3 * 8.0 * n_s * n_s + 8.0 * n_c * n_f + (3 * 8.0 * n_f * n_f if name in FLOATING_AUX else 0.0)
+            if model_bytes > largest:
+                largest, biggest = model_bytes, (spec["index"], name, m)
             series += 1
     watched = len(settings.get("history_nodes") or [0, 0]) * dof
     columns = series * (watched + 5)
@@ -274,8 +276,11 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
     seconds += (3 * DYNAMICS_FIGURE_SECONDS + series * (frames * VTU_SECONDS + 0.05)
                 + steps * columns * CSV_VALUE_SECONDS)
     # the run in progress holds its list of steps (an array each) besides the histories kept so far
-    peak = held + (steps + 1.0) * (8.0 * n0 + 120.0) + largest + steps * columns * 40.0
-    return {"stage": "dynamics", "bytes": peak, "seconds": seconds, "steps": steps, "field": field}
+    histories = held + (steps + 1.0) * (8.0 * n0 + 120.0) + steps * columns * 40.0
+    row = {"stage": "dynamics", "bytes": histories + largest, "seconds": seconds, "steps": steps, "field": field}
+    if biggest is not None and largest > histories:  # a dense coarse model, not the steps, is the memory
+        row.update(field=f"dynamics.model[{biggest[0]}]", model=f"{biggest[1]!r} on level {biggest[2]}")
+    return row
 
 
 # --- the file outputs -------------------------------------------------------------------------------
@@ -318,8 +323,8 @@ def guard(rows: list[dict]) -> None:
         need = held + row["bytes"]
         if need > USABLE * free:
             field, remedy = _remedy(row)
-            raise ResourceError(f"stage {row['stage']!r} would need about {_size(need)} in all, more than the "
-                                f"{_size(free)} of free memory; remedy: {remedy}", field=field)
+            raise ResourceError(f"{field}: stage {row['stage']!r} would need about {_size(need)} in all, more than "
+                                f"the {_size(free)} of free memory; remedy: {remedy}", field=field)
         if held_for_the_run(row):
             held = need
 
@@ -330,6 +335,11 @@ def held_for_the_run(row: dict) -> bool:
 
 def _remedy(row: dict) -> tuple[str, str]:
     stage = row["stage"]
+    if stage == "dynamics" and "model" in row:
+        return row["field"], (f"the coarse model {row['model']} is dense on its retained and floating DOFs (with "
+                              f"the floating block's modes); use a coarser level for it (fewer floating DOFs: a "
+                              f"lower level), an approximation with fewer auxiliary DOFs (guyan, craig_bampton with "
+                              f"a small parameter) or a larger spacing")
     if stage == "dynamics":
         field = row.get("field", "dynamics.steps")
         return field, (f"{row.get('steps', 0):.3g} time steps keep every step's displacements; set fewer "
