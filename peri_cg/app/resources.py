@@ -287,7 +287,7 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
 
 # A matplotlib figure, a VTU file, a value of a CSV table (formatted), measured on the shipped scenes.
 FIGURE_SECONDS, VTU_SECONDS, CSV_VALUE_SECONDS = 1.0, 0.01, 1.5e-6
-DYNAMICS_FIGURE_SECONDS = 0.3  # a panel figure of the dynamics' histories or energies (lines, no field)
+DYNAMICS_FIGURE_SECONDS = 0.6  # a panel figure of the dynamics' histories, energies or errors (0.3-1.3 s measured)
 
 
 def output_estimates(plan, model, sizes: list[int]) -> list[dict]:
