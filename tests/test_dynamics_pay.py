@@ -111,20 +111,21 @@ def test_the_exact_model_keeps_level_0s_step(exact_chain):
 
 
 def test_a_sparse_level_runs_like_its_densified_operator(PETSc):
-    """The localized level stores K^m sparse: lumped static, Guyan (both masses), Craig-Bampton and
-    the damped bath step with its sparse product, and their trajectories equal those of the same
-    operator densified to 1e-12."""
-    hierarchy, system, free, load = chain("localized", levels=2)
+    """The localized level stores K^m sparse: lumped static, Guyan (both masses), Craig-Bampton, the
+    damped bath, block Krylov and a Gaussian window step with its sparse product, and their
+    trajectories equal those of the same operator densified to 1e-12."""
+    hierarchy, system, free, load = chain("localized", levels=2, n=321)
     sparse, dense = (kr.level_split(hierarchy, 2, system, free, densify=d) for d in (False, True))
     assert hasattr(sparse.static, "tocsr") and isinstance(dense.static, np.ndarray)
     assert np.abs(sparse.static.toarray() - dense.static).max() == 0
-    assert sparse.static.nnz < 0.5 * sparse.n_c ** 2
+    assert sparse.static.nnz < sparse.n_c ** 2 / 3          # sparser than the densify threshold
     dt = 0.4 * system.critical_step()
     masses = np.repeat(hierarchy.nodal_mass(2), 1)[np.isin(hierarchy[2].nodes, free)]
     spectrum = kr.modes(sparse)
     builds = [lambda s: ap.lumped_static(s, masses), lambda s: ap.guyan(s, mass="lumped"),
               lambda s: ap.guyan(s), lambda s: ap.craig_bampton(s, 4, spectrum=spectrum),
-              lambda s: ap.damped_bath(s, 50.0, spectrum=spectrum)]
+              lambda s: ap.damped_bath(s, 50.0, spectrum=spectrum), lambda s: ap.block_krylov(s, 8),
+              lambda s: ap.window(s, 20.0, dt, spectrum=spectrum)]
     for build in builds:
         a, b = build(sparse), build(dense)
         assert hasattr(a.system.K, "tocsr"), a.name

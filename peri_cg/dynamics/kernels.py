@@ -117,7 +117,8 @@ def level_split(hierarchy, m: int, system: LinearSystem, free: np.ndarray, densi
     """The split of level 0's `system` (its `free` DOFs of level 0) kept by level m of a static
     `hierarchy`; its static part is the level's operator K^m, kept sparse (scipy CSR) when the level
     stores it sparse (localized, probed or any sparse operator: the models step with sparse products)
-    unless `densify`. The constrained level-0 nodes must be retained on level m (pass them in
+    unless `densify` or its CSR storage exceeds half the dense one (fill above 1/3: a dense product is
+    faster there). The constrained level-0 nodes must be retained on level m (pass them in
     coarsen's `keep`)."""
     level = hierarchy[m]
     retained = level.dofs()
@@ -131,6 +132,8 @@ def level_split(hierarchy, m: int, system: LinearSystem, free: np.ndarray, densi
     operator = level.operator
     if operator.stored and not densify:     # the level's own storage: sparse for a sparse level
         static = operator.block(rows, rows).array
+        if stored_bytes(static) > 0.5 * 8 * len(rows) ** 2:   # CSR of > 1/3 fill: dense products are faster
+            static = dense(static)
     else:
         static = operator.dense_block(rows, rows)
     return split(system, positions[is_free], static, label=f"level {m}")

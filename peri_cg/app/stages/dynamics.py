@@ -35,6 +35,7 @@ CONSERVATIVE = ("central_difference", "newmark", "crank_nicolson")   # whose ene
 SPECTRAL = ("exact", "craig_bampton", "damped_bath", "window", "exponential_sum", "sharp_cut")
 DRIFT = 1e-8          # a conforming model's energy balance holds to round-off
 DRIFT_WARN = 1e-2     # a dissipative scheme's (Euler) balance: off by more is a warning with its number
+OWN_DENSE = 256       # Craig-Bampton's own k modes: dense eigh (lowest k) up to this many floating DOFs, SLEPc above
 ENERGY_RATIO = 1e3    # a coarse model storing more than this times level 0's energy grows: not passive
 
 
@@ -70,7 +71,8 @@ LABELS = {"damped_bath": "damped bath", "sharp_cut": "sharp cut"}
 
 def own_modes(spec: dict, n_floating: int) -> bool:
     """Craig-Bampton's k lowest modes (k < the floating DOFs): computed by the model itself (SLEPc
-    shift-and-invert, kernels.modes), not taken from the level's shared decomposition."""
+    shift-and-invert above OWN_DENSE floating DOFs, where its start-up costs less than a dense eigh),
+    not taken from the level's shared decomposition."""
     options = spec["options"]
     return (spec["approximation"] == "craig_bampton" and options.get("by", "lowest") == "lowest"
             and spec["parameter"] < n_floating)
@@ -89,7 +91,7 @@ def builder(error, s, m: int, spec: dict, dt: float, steps: int, load, spectra: 
     extra = 0.0
     if own_modes(spec, len(s.floating)):
         def build():
-            spectrum = kr.modes(s, parameter, method="slepc")
+            spectrum = kr.modes(s, parameter, method="slepc" if len(s.floating) > OWN_DENSE else "dense")
             return ap.make(name, s, parameter, spectrum=spectrum, by="lowest")
         return build, 0.0
     if name in SPECTRAL:
