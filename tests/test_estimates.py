@@ -137,6 +137,19 @@ def test_estimates_are_capped_by_the_body(tmp_path, change, most):
     assert resources.body_bytes(n, 2, 1000.0) <= n * (resources.NODE_BYTES + resources.BOND_BYTES * (n - 1))
 
 
+def test_the_cache_file_estimate_counts_only_the_levels_the_run_builds(tmp_path):
+    """plate_localized_2d as shipped builds level 3 only: its hierarchy.npz holds K^0 and one dense
+    level (measured 1.9 s to write), not the dense levels 1 and 2 it never builds (was 77 s)."""
+    def cache_seconds(solve_levels):
+        scene = copy.deepcopy(BASE)
+        scene["outputs"]["solve_levels"] = solve_levels
+        (tmp_path / str(len(solve_levels))).mkdir()
+        rows = estimated(write_scene(tmp_path / str(len(solve_levels)), scene))
+        return next(r["seconds"] for r in rows if r["stage"] == "hierarchy_file")
+
+    assert cache_seconds([0]) < cache_seconds([0, 2]) < cache_seconds([0, 1, 2])
+
+
 def test_check_prints_a_row_for_every_stage_it_runs(tmp_path, capsys):
     from peri_cg.app import cli
 

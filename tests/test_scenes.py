@@ -101,12 +101,6 @@ def visible_files(directory: Path) -> list[str]:
 
 # --- 1. the shipped scenes -----------------------------------------------------------------
 
-# Shipped scenes whose full run needs more memory than a small machine has (plate_localized_2d: its
-# level 1 alone 18 GB resident, levels 1 and 2 about 29 GB estimated; docs/performance.md): `check`
-# may refuse them there, with the stage and the remedy (exit 2), and passes them on a larger one.
-LARGER_THAN_SOME_MACHINES = {"plate_localized_2d.toml"}
-
-
 def test_every_shipped_scene_passes_check_and_builds():
     from peri_cg.app import scene
 
@@ -116,11 +110,8 @@ def test_every_shipped_scene_passes_check_and_builds():
     for path in SHIPPED:
         result = results[path.name]
         assert "Traceback" not in result.stderr
-        if path.name in LARGER_THAN_SOME_MACHINES and result.returncode == 2 and "free memory" in result.stderr:
-            pass  # refused by the memory guard before any work, naming the stage: check's job on a smaller machine
-        else:
-            assert result.returncode == 0, f"{path.name}: {result.stderr}"
-            assert f"{path}: ok:" in result.stdout, result.stdout
+        assert result.returncode == 0, f"{path.name}: {result.stderr}"
+        assert f"{path}: ok:" in result.stdout, result.stdout
         loaded = scene.load(str(path))
         model = scene.build(loaded)
         assert model.body.n_nodes > 0 and model.bonds.n_bonds > 0

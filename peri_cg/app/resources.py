@@ -306,7 +306,8 @@ def output_estimates(plan, model, sizes: list[int]) -> list[dict]:
         nodes = sum(sizes[m] for m in plan.solve_levels)
         rows.append({"stage": "vtu", "bytes": 0.0, "seconds": VTU_SECONDS * len(plan.solve_levels) + 2e-6 * nodes})
     if plan.hierarchy_file:
-        entries = sum(s * dof * s * dof for s in sizes[1:]) + 2 * n0 * 30
+        # the levels the run builds (at most dense), not every level of the hierarchy
+        entries = sum((sizes[m] * dof) ** 2 for m in plan.operator_levels if m > 0) + 2 * n0 * 30
         rows.append({"stage": "hierarchy_file", "bytes": 0.0, "seconds": 0.05 + 8.0 * entries / 2e8})
     return rows
 
