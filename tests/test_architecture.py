@@ -20,9 +20,10 @@ ALLOWED = {
     "solvers": BELOW_SOLVERS,
     "files": BELOW_SOLVERS,
     "dynamics": BELOW_SOLVERS | {"solvers"},
+    "damage": BELOW_SOLVERS | {"solvers"},
     "examples": BELOW_SOLVERS | {"solvers", "dynamics"},
     "studies": BELOW_SOLVERS | {"solvers", "examples"},
-    "app": BELOW_SOLVERS | {"solvers", "examples", "studies", "dynamics", "files"},
+    "app": BELOW_SOLVERS | {"solvers", "examples", "studies", "dynamics", "damage", "files"},
     "main": {"app"},
 }
 
