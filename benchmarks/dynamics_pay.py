@@ -118,7 +118,8 @@ def main() -> None:
     with threadpool_limits(1):
         for title, data in (("bar_pulse_dynamics.toml (1D composite bar, exact levels, dense K^m)", bar()),
                             ("2D cracked plate, exact method (dense K^m)", plate("exact")),
-                            ("2D cracked plate, localized method, radius 2 (sparse K^m)", plate("localized")),
+                            ("2D cracked plate, localized method, radius 2 (K^m fill 77 % and 100 %: stepped dense)",
+                             plate("localized")),
                             ("2D cracked plate, localized method, radius 2, a smooth pulse (width 0.4)",
                              plate("localized", 0.4))):
             before, after = run(data, "common"), run(data, "own")
