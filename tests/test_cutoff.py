@@ -89,3 +89,14 @@ def test_smooth_pulse_below_sharp_above_as_guyan_measures(bar):
     assert "lies below level 1's cut-off" in smooth.sentence() and "can be accurate" in smooth.sentence()
     assert "no coarse model of this level can be both cheap and accurate" in sharp.sentence()
     assert sharp.as_dict()["below"] is False and sharp.as_dict()["sentence"] == sharp.sentence()
+
+
+def test_the_sentences():
+    """One line each, numbers with two digits and a plain exponent."""
+    assert cutoff.Case(3, 2.1e4, 8.7e4).sentence() == (
+        "the load's spectrum (99 % below 2.1e4 rad/s) lies below level 3's cut-off 8.7e4 rad/s: "
+        "coarse models can be accurate")
+    assert cutoff.Case(3, 6.1e5, 7.2e4).sentence() == (
+        "the load's spectrum (99 % below 6.1e5 rad/s) excites frequencies above level 3's cut-off 7.2e4 rad/s: "
+        "no coarse model of this level can be both cheap and accurate")
+    assert cutoff.rate(9.09e-1) == "9.1e-1"

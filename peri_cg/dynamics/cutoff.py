@@ -49,16 +49,22 @@ class Case:
         return self.load_frequency / self.cutoff
 
     def sentence(self) -> str:
-        spectrum = f"the load's spectrum ({100 * self.fraction:g} % below {self.load_frequency:.2g} rad/s)"
+        spectrum = f"the load's spectrum ({100 * self.fraction:g} % below {rate(self.load_frequency)} rad/s)"
         if self.below:
-            return (f"{spectrum} lies below level {self.level}'s cut-off {self.cutoff:.2g} rad/s: "
+            return (f"{spectrum} lies below level {self.level}'s cut-off {rate(self.cutoff)} rad/s: "
                     f"coarse models can be accurate")
-        return (f"{spectrum} excites frequencies above level {self.level}'s cut-off {self.cutoff:.2g} rad/s: "
+        return (f"{spectrum} excites frequencies above level {self.level}'s cut-off {rate(self.cutoff)} rad/s: "
                 f"no coarse model of this level can be both cheap and accurate")
 
     def as_dict(self) -> dict:
         return dict(level=self.level, load_frequency=self.load_frequency, cutoff=self.cutoff,
                     fraction=self.fraction, below=self.below, sentence=self.sentence())
+
+
+def rate(x: float) -> str:
+    """2.1e4, 8.7e-3: two digits, the exponent without sign padding."""
+    mantissa, exponent = f"{x:.1e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
 
 
 def load_frequency(function: Callable, times: np.ndarray, fraction: float = 0.99, pad: int = 8) -> float:
