@@ -8,8 +8,8 @@ Runs the dynamics stage (no files) on
      Gaussian pulse on two nodes of the right edge, two levels: a driven region and the history nodes
      keep level 0's spacing on every level, and their stiff, light nodes bound the coarse limit): by
      the exact method (dense K^m) and by the localized method at radius 2 (sparse K^m) with a sharp
-     pulse (width 0.05: its spectrum reaches level 0's cut-off), and by the localized method with a
-     smooth pulse (width 0.4),
+     pulse (width 0.05: its spectrum reaches level 0's cut-off), and by both with a smooth pulse
+     (width 0.4),
 each twice: "before" = every model at level 0's step (`dynamics.step = "common"`), the shared
 fixed-interface decomposition charged to every model that uses it, Craig-Bampton lowest taken from
 the whole decomposition (the code before issue 22); "after" = each model at its own step
@@ -120,6 +120,7 @@ def main() -> None:
                             ("2D cracked plate, exact method (dense K^m)", plate("exact")),
                             ("2D cracked plate, localized method, radius 2 (K^m fill 77 % and 100 %: stepped dense)",
                              plate("localized")),
+                            ("2D cracked plate, exact method, a smooth pulse (width 0.4)", plate("exact", 0.4)),
                             ("2D cracked plate, localized method, radius 2, a smooth pulse (width 0.4)",
                              plate("localized", 0.4))):
             before, after = run(data, "common"), run(data, "own")
