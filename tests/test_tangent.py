@@ -142,7 +142,8 @@ def test_force_is_objective(solid_case, rng):
     F_rot = nl.internal_force(body, bonds, case.materials, y @ Q.T - body.points, mixing=case.mixing)
     assert np.abs(F_rot - (F @ Q.T).ravel()).max() <= 1e-12 * np.abs(F).max()
     E = nl.strain_energy(body, bonds, case.materials, u, case.mixing)
-    assert nl.strain_energy(body, bonds, case.materials, y @ Q.T - body.points, case.mixing) == pytest.approx(E, rel=1e-12)
+    rotated = nl.strain_energy(body, bonds, case.materials, y @ Q.T - body.points, case.mixing)
+    assert rotated == pytest.approx(E, rel=1e-12)
 
 
 def test_refusals():

@@ -41,9 +41,9 @@ from peri_cg.model.materials import LPS, Diffusion, resolve
 class Deformed:
     """The state of every bond at a displacement u: what the force and the tangent share.
 
-    stretched  |Y| per undirected bond;  extension  e = |Y| - |xi|;  M  Y / |Y|;  force  f_b (the bond's force magnitude,
-    > 0 in tension);  H, s  the rows and coefficients of the material part H^T diag(s) H;
-    theta  the LPS dilatation per node (None for bond-based).
+    stretched  |Y| per undirected bond;  extension  e = |Y| - |xi|;  M  Y / |Y|;
+    force  f_b (the bond's force magnitude, > 0 in tension);  H, s  the rows and coefficients of
+    the material part H^T diag(s) H;  theta  the LPS dilatation per node (None for bond-based).
     """
 
     body: Body

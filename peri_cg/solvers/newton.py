@@ -41,7 +41,8 @@ class Iteration:
     """One Newton iteration: its step and number, the relative residual before it, the step
     length taken, and seconds: assembly of F and T, re-coarsening (level m's Schur complement
     and the factor of T_ff the refinement uses; 0 at level 0), the solve (level 0: the
-    factorization of T_ff and its solve; level m: the coarse solve) and the refinement."""
+    factorization of T_ff and its solve; level m: the dense coarse solve) and the transfer
+    (level m: the restriction S^T b and the refinement S du_c + [0; T_ff^-1 b_f])."""
 
     step: int
     iteration: int
@@ -89,6 +90,7 @@ def _step_coarse(body, T, b: np.ndarray, problem: Problem, fixed: np.ndarray, de
         transfer.factor  # T_ff of the refinement, factored once: part of the re-coarsening
         t1 = time.perf_counter()
         b_c = transfer.restrict(b)                        # S^T b
+        t2 = time.perf_counter()
         fixed_c, _ = problem.constraints(level)
         delta_c = np.zeros(level.n_dofs)
         delta_c[fixed_c] = delta[np.searchsorted(fixed, transfer.kept[fixed_c])]   # kept: level-0 DOFs of level m
@@ -97,11 +99,11 @@ def _step_coarse(body, T, b: np.ndarray, problem: Problem, fixed: np.ndarray, de
         du_c = delta_c.copy()
         with op.block(free_c, free_c).factor(prefix) as factor:
             du_c[free_c] = factor.solve(b_c[free_c] - op.block(free_c, fixed_c) @ delta_c[fixed_c])
-        t2 = time.perf_counter()
+        t3 = time.perf_counter()
         du = transfer.prolong(du_c)
         du[transfer.free] += transfer.factor.solve(b[transfer.free])
-        t3 = time.perf_counter()
-    return du, {"coarsen_seconds": t1 - t0, "solve_seconds": t2 - t1, "refine_seconds": t3 - t2}
+        t4 = time.perf_counter()
+    return du, {"coarsen_seconds": t1 - t0, "solve_seconds": t3 - t2, "refine_seconds": (t2 - t1) + (t4 - t3)}
 
 
 def newton(body, bonds, materials, problem: Problem, steps: int = 5, tolerance: float = 1e-10,
