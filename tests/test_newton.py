@@ -9,7 +9,9 @@ import pytest
 import peri_cg as pc
 from peri_cg.errors import InputError
 from peri_cg.coarsening.hierarchy import Level
-from peri_cg.model import forces
+from peri_cg.coarsening import coarsen
+from peri_cg.model import forces, nonlinear
+from peri_cg.solvers import newton as newton_module
 from peri_cg.solvers.newton import newton
 from peri_cg.solvers.problem import Displacement, Force, Problem, solve
 
@@ -90,6 +92,31 @@ def test_recoarsened_steps_follow_level0(PETSc, law, dim, levels):
     for name in ("left", "right"):
         np.testing.assert_allclose(coarse.forces[-1][name], fine.forces[-1][name], rtol=0,
                                    atol=1e-9 * np.abs(fine.forces[-1][name]).max())
+
+
+@pytest.mark.parametrize("law", [BB, LPS], ids=["bond-based", "LPS"])
+def test_one_recoarsened_step_is_the_level0_step(PETSc, law, rng=np.random.default_rng(7)):
+    """One tangent system with a residual at every DOF and a prescribed increment: the coarse
+    correction on exact level 2, refined with the particular part T_ff^-1 b_f, is the level-0 step;
+    without that part (the refinement of a coarse solution alone) it is not."""
+    body, bonds = _strip()
+    problem = _cantilever(body, 0.3)
+    u = (body.points @ np.array([[0.1, 0.2], [0.0, 0.05]]).T + 1e-3 * rng.standard_normal((body.n_nodes, 2))).ravel()
+    state = nonlinear.deformed(body, bonds, law, u)
+    T, b = state.tangent(), -state.internal_force()
+    level0 = Level(0, np.arange(body.n_nodes), body.volumes, None, 2)
+    fixed, values = problem.constraints(level0)
+    delta = values - u[fixed]
+    fine, _ = newton_module._step_level0(T, b, fixed, delta, "test_")
+    coarse, seconds = newton_module._step_coarse(body, T, b, problem, fixed, delta, 2, {}, "test_")
+    assert np.abs(coarse - fine).max() <= 1e-10 * np.abs(fine).max()
+    assert set(seconds) == {"coarsen_seconds", "solve_seconds", "refine_seconds"}
+    free = np.setdiff1d(np.arange(T.shape[0]), fixed)
+    np.testing.assert_allclose((T @ fine)[free], b[free], rtol=0, atol=1e-9 * np.abs(b).max())
+    with coarsen(body, T, 2, 2, keep=problem.nodes_to_keep(), build=[2]) as hierarchy:  # no particular part
+        kept = hierarchy.transfer(2, 0).kept
+        homogeneous = hierarchy.refine(fine[kept].reshape(-1, 2), 2, to=0).ravel()
+    assert np.abs(homogeneous - fine).max() > 1e-3 * np.abs(fine).max()
 
 
 def test_dead_load_and_line_search(PETSc):
