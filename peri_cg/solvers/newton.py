@@ -39,10 +39,11 @@ from peri_cg.solvers.problem import Displacement, Problem
 @dataclasses.dataclass(frozen=True)
 class Iteration:
     """One Newton iteration: its step and number, the relative residual before it, the step
-    length taken, and seconds: assembly of F and T, re-coarsening (level m's Schur complement
-    and the factor of T_ff the refinement uses; 0 at level 0), the solve (level 0: the
-    factorization of T_ff and its solve; level m: the dense coarse solve) and the transfer
-    (level m: the restriction S^T b and the refinement S du_c + [0; T_ff^-1 b_f])."""
+    length taken, and seconds: assembly (F and T, the bond state at the new iterate and any line
+    search's trials), re-coarsening (level m's Schur complement and the factor of T_ff the
+    refinement uses; 0 at level 0), the solve (level 0: the factorization of T_ff and its solve;
+    level m: the dense coarse solve) and the transfer (level m: the restriction S^T b and the
+    refinement S du_c + [0; T_ff^-1 b_f])."""
 
     step: int
     iteration: int
@@ -131,8 +132,8 @@ def newton(body, bonds, materials, problem: Problem, steps: int = 5, tolerance: 
     u = np.zeros(n * d)
     result = NewtonResult(u.reshape(n, d).copy(), [], [], [], [], True, levels)
     for step in range(1, steps + 1):
-        factor_ = step / steps
-        target, f = factor_ * values, factor_ * load
+        load_factor = step / steps
+        target, f = load_factor * values, load_factor * load
         trial = u.copy()
         state = nonlinear.deformed(body, bonds, materials, trial, mixing)
         for iteration in range(max_iterations + 1):
@@ -154,7 +155,9 @@ def newton(body, bonds, materials, problem: Problem, steps: int = 5, tolerance: 
                 du, seconds = _step_level0(T, b, fixed, delta, prefix)
             else:
                 du, seconds = _step_coarse(body, T, b, problem, fixed, delta, levels, options, prefix)
+            t1 = time.perf_counter()
             alpha, state = _advance(body, bonds, materials, mixing, trial, du, f, R, free, delta, line_search)
+            assemble += time.perf_counter() - t1  # the bond state at the new iterate (and the line search's)
             trial = trial + alpha * du
             result.iterations.append(Iteration(step, iteration, float(relative), alpha, assemble,
                                                seconds.get("coarsen_seconds", 0.0), seconds["solve_seconds"],
@@ -165,7 +168,7 @@ def newton(body, bonds, materials, problem: Problem, steps: int = 5, tolerance: 
             if isinstance(c, Displacement):
                 nodes = np.atleast_1d(c.nodes)
                 forces[c.name] = R.reshape(n, d)[nodes].sum(axis=0)
-        result.u, result.load_factors, result.forces = u.reshape(n, d).copy(), result.load_factors + [factor_], \
+        result.u, result.load_factors, result.forces = u.reshape(n, d).copy(), result.load_factors + [load_factor], \
             result.forces + [forces]
         result.residuals.append(float(relative))
     return result
