@@ -230,3 +230,133 @@ def test_two_runs_give_the_same_sequence_and_the_cap_marks_the_run_incomplete(co
         assert [c["load"] for c in first.curve] == [c["load"] for c in second.curve]
     capped = crack("largest", cap=2)
     assert not capped.complete and "after 2 solves" in capped.stop and capped.frames
+
+
+# --- the [damage] scene section ------------------------------------------------------------------
+
+SCENE = {
+    "scene": {"name": "small_notched_plate", "dimension": 2},
+    "body": {"kind": "grid", "extent": [0.3, 0.15], "spacing": 0.01, "thickness": 0.01},
+    "horizon": {"factor": 3.015},
+    "material": [{"name": "glass", "law": "bond_based", "youngs_modulus": 7.2e10, "plane": "stress",
+                  "density": 2500.0}],
+    "crack": [{"segment": [[0.15, 0.0], [0.15, 0.04]]}],
+    "region": [{"name": "left", "box": [[0.0, 0.0], [0.03, 0.15]]},
+               {"name": "right", "box": [[0.27, 0.0], [0.3, 0.15]]}],
+    "boundary": [{"region": "left", "displacement": [0.0, 0.0]},
+                 {"region": "right", "displacement": [1.5e-5, 0.0]}],
+    "damage": {"energy_release_rate": 4.0, "increments": 10, "rule": "all", "max_iterations": 200,
+               "monitor": "right"},
+}
+
+
+def run_scene(tmp_path, scene, command="run"):
+    import copy
+    import io
+    import contextlib
+
+    from test_bad_inputs import dumps
+
+    from peri_cg.app import cli
+
+    path = tmp_path / "scene.toml"
+    path.write_text(dumps(copy.deepcopy(scene)))
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = cli.main([command, str(path), "--out", str(tmp_path / "out"), "--quiet"])
+    return code, err.getvalue()
+
+
+def test_a_scene_grows_a_crack_and_writes_every_output(tmp_path):
+    import csv
+    import json
+
+    import meshio
+
+    code, err = run_scene(tmp_path, SCENE)
+    assert code == 0, err
+    out = tmp_path / "out"
+    report = json.loads((out / "report.json").read_text())
+    d = report["damage"]
+    assert d["broken"] > 0 and d["complete"] and d["separated"]
+    assert d["materials"][0]["energy_release_rate"] == pytest.approx(4.0)
+    rows = json.loads((out / "damage_curve.json").read_text())["rows"]
+    with open(out / "damage_curve.csv") as f:
+        csv_rows = list(csv.DictReader(f))
+    assert len(rows) == len(csv_rows) == d["solves"] + d["scaled"]
+    assert [float(r["load"]) for r in csv_rows] == [r["load"] for r in rows]
+    assert abs(rows[-1]["load"]) <= 1e-9 * max(abs(r["load"]) for r in rows)
+    bonds = json.loads((out / "damage_bonds.json").read_text())
+    assert len(bonds) == d["broken"] and all(b["stretch"] > b["critical_stretch"] for b in bonds)
+    assert len({b["bond"] for b in bonds}) == len(bonds)
+    # the last VTU's damage is broken / total bonds per node, from the broken list
+    from peri_cg.app import scene as scene_mod
+    from peri_cg.app.build import build
+
+    model = build(scene_mod.load(str(tmp_path / "scene.toml")))
+    broken = np.bincount(model.bonds.pairs[[b["bond"] for b in bonds]].ravel(), minlength=model.body.n_nodes)
+    total = model.bonds.family_sizes(model.body.n_nodes)
+    last = sorted((out / "damage").glob("damage_*.vtu"))[-1]
+    assert np.allclose(meshio.read(last).point_data["damage"], broken / total, rtol=0, atol=1e-15)
+    assert (out / "damage.pvd").read_text().count("<DataSet") == d["increments_run"]
+    for name in ("damage_curve.png", "damage_crack.png", "damage_bonds.csv"):
+        assert (out / name).stat().st_size > 0
+    md = (out / "report.md").read_text()
+    assert "Damage (quasi-static crack at level 0" in md and "| bonds broken / total |" in md
+
+
+def with_damage(**changes):
+    import copy
+
+    scene = copy.deepcopy(SCENE)
+    for key, value in changes.items():
+        if value is None:
+            scene["damage"].pop(key, None)
+        else:
+            scene["damage"][key] = value
+    return scene
+
+
+BAD = [
+    (with_damage(energy_release_rate=0.0), "damage.energy_release_rate: must be a positive finite number"),
+    (with_damage(energy_release_rate=-4.0), "damage.energy_release_rate: must be a positive finite number"),
+    (with_damage(energy_release_rate=None, critical_stretch=float("nan")), "damage.critical_stretch: must be a finite"),
+    (with_damage(energy_release_rate=None, critical_stretch=float("inf")), "damage.critical_stretch: must be a finite"),
+    (with_damage(energy_release_rate=None, critical_stretch=-1e-3), "damage.critical_stretch: must be a positive"),
+    (with_damage(critical_stretch=1e-3), "damage: give exactly one of critical_stretch"),
+    (with_damage(energy_release_rate=None), "damage: give exactly one of critical_stretch"),
+    (with_damage(increments=0), "damage.increments: must be an integer >= 1"),
+    (with_damage(increments=None), "damage.increments: missing"),
+    (with_damage(max_iterations=0), "damage.max_iterations: must be an integer >= 1"),
+    (with_damage(rule="smallest"), "damage.rule: 'smallest' is not one of"),
+    (with_damage(monitor="middle"), "damage.monitor: 'middle' is no [[boundary]] region"),
+]
+
+
+@pytest.mark.parametrize("scene, message", BAD + [
+    (dict(with_damage(), material=[{"name": "m", "law": "lps", "bulk_modulus": 1e9, "shear_modulus": 5e8}]),
+     "material[0].law: a bond-stretch criterion for law 'lps' is not implemented"),
+    (dict(with_damage(), material=[{"name": "m", "law": "diffusion", "conductivity": 1.0}]),
+     "material[0].law: a diffusion law has no bond stretch"),
+], ids=lambda v: v if isinstance(v, str) else "")
+def test_bad_damage_input_is_one_line_the_same_for_check_and_run(tmp_path, scene, message):
+    results = [run_scene(tmp_path / command, scene, command) for command in ("check", "run")
+               if (tmp_path / command).mkdir() is None]
+    for code, err in results:
+        lines = [line for line in err.splitlines() if line.startswith("peri-cg: error:")]
+        assert code == 2 and len(lines) == 1 and message in lines[0], err
+        assert any(word in lines[0] for word in ("give", "use", "add", "e.g.", "not allowed", "is not one of"))  # names the fix
+    same = [err.splitlines()[-1].split("scene.toml: ", 1)[1] for _, err in results]
+    assert same[0] == same[1]
+    assert not (tmp_path / "run" / "out" / "report.json").exists()
+
+
+def test_the_iteration_cap_keeps_the_state_and_marks_the_run_incomplete(tmp_path):
+    import json
+
+    code, err = run_scene(tmp_path, with_damage(max_iterations=2))
+    assert code == 0, err
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert not report["damage"]["complete"] and "after 2 solves" in report["damage"]["stop"]
+    assert any("raise damage.max_iterations" in w for w in report["warnings"])
+    assert (tmp_path / "out" / "damage_bonds.csv").exists() and (tmp_path / "out" / "damage.pvd").exists()

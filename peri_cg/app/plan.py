@@ -73,6 +73,7 @@ class Plan:
     route: str = "replicated"           # "distributed" or "replicated" (`route` below)
     route_note: str = ""                # why a run on several ranks takes the replicated route
     coarsening: CoarseningSpec | None = None  # the parsed [coarsening] table (`coarsening_spec`)
+    damage: dict | None = None          # the [damage] settings (app/stages/damage.py read)
 
     @property
     def steps(self) -> list:
@@ -144,6 +145,9 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
                 out_dir or outputs.get("dir", os.path.join("out", scene.name)), stability, warn_only,
                 bool(outputs.get("error_vs_runtime", False)) and dynamics is None, dynamics)
     plan.coarsening = spec
+    from peri_cg.app.stages.damage import read as read_damage
+
+    plan.damage = read_damage(scene)
     plan.route, plan.route_note = route(scene, plan, ranks)
     return plan
 
@@ -201,7 +205,7 @@ def blockers(scene: Scene, plan: Plan) -> list[str]:
                    f"with method {' or '.join(repr(name) for name in distributed)})")
     replicated_only = {"outputs.error_vs_runtime": plan.error_vs_runtime,
                        "outputs.hierarchy_file": plan.hierarchy_file,
-                       "[dynamics]": plan.dynamics is not None}
+                       "[dynamics]": plan.dynamics is not None, "[damage]": plan.damage is not None}
     for field, wanted in replicated_only.items():
         if wanted:
             out.append(f"{field} runs on the replicated route only")

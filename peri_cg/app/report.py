@@ -38,6 +38,7 @@ def collect(context) -> dict:
         "error_vs_runtime": context.error_vs_runtime,
         "recommendation": context.recommendation,
         "dynamics": context.dynamics,
+        "damage": context.damage,
         "coarsening": hierarchy.method.describe(),
         "counts": dict(hierarchy.counts),
         "warnings": list(context.warnings) + [w for w in getattr(model, "deprecated", ()) if w not in context.warnings],
@@ -164,7 +165,7 @@ def invariance_summary(levels: list[dict], plan) -> dict | None:
 def markdown(report: dict) -> str:
     """report.md: error against run time, level by level, then the stages."""
     sections = (heading, levels_table, costs_table, end_forces, invariance, refinement, stability, error_vs_runtime,
-                dynamics, warning_items, stages)
+                dynamics, damage, warning_items, stages)
     return "\n".join(line for section in sections for line in section(report)) + "\n"
 
 
@@ -301,6 +302,12 @@ def stages(report: dict) -> list[str]:
     for s in report["stages"]:
         lines.append(f"| {s['name']} | {'yes' if s['ran'] else 'no'} | {s['seconds']:.3f} | {s['reason']} |")
     return lines
+
+
+def damage(report: dict) -> list[str]:
+    from peri_cg.app.stages.damage import markdown as damage_markdown
+
+    return damage_markdown(report)
 
 
 def dynamics(report: dict) -> list[str]:

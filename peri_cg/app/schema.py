@@ -96,6 +96,11 @@ SCHEMA: dict[str, Any] = {
                                           "start": (str, False, ("coarse", "load")),
                                           "kind": (str, False, ("gaussian", "triangular")),
                                           "mass": (str, False, ("consistent", "lumped"))})}, False),
+    # A quasi-static crack at level 0 (app/stages/damage.py read checks the values; docs/damage.md).
+    "damage": ({"critical_stretch": (NUM, False, None), "energy_release_rate": (NUM, False, None),
+                "increments": (int, False, None), "rule": (str, False, ("all", "largest")),
+                "max_iterations": (int, False, None), "monitor": (str, False, None),
+                "unbreakable": (list, False, None)}, False),
 }
 
 

@@ -72,6 +72,7 @@ class BondSet:
         self.dof = parts.H.shape[1] // body.n_nodes
         xi = bonds.vectors(body.points)
         self.length = np.linalg.norm(xi, axis=1)
+        self.unit = xi / self.length[:, None]
         self.intact = np.ones(bonds.n_bonds, dtype=bool)
         self.total_per_node = bonds.family_sizes(body.n_nodes)
 
@@ -112,6 +113,36 @@ class BondSet:
     def pieces(self) -> np.ndarray:
         """The piece of every node in the graph of the intact bonds."""
         return pieces.from_pairs(self.body.n_nodes, self.bonds.pairs[self.intact])
+
+    def loose_directions(self, tolerance: float = 1e-10) -> list[tuple[np.ndarray, int]]:
+        """(nodes, component) pairs that pin every node-local mechanism of the intact bonds.
+
+        A node whose intact bonds do not span R^d (all along one line, or one plane in 3D; none at
+        all) has a null vector z of K^0 at it alone: z is orthogonal to each of its bonds, so H z = 0
+        and no bond's stretch nor any reaction depends on it. Prescribing u = 0 in the components
+        chosen by a pivoted QR of the null directions removes it exactly. Its block is
+        B_i = sum_b beta_b n_b n_b^T over its intact bonds; a direction is null below
+        `tolerance` times the block's largest eigenvalue."""
+        import scipy.linalg
+
+        d, n = self.body.dim, self.body.n_nodes
+        if self.dof != d:
+            return []
+        pairs, unit, beta = self.bonds.pairs[self.intact], self.unit[self.intact], self.beta[self.intact]
+        block = np.zeros((n, d, d))
+        outer = beta[:, None, None] * unit[:, :, None] * unit[:, None, :]
+        np.add.at(block, pairs[:, 0], outer)
+        np.add.at(block, pairs[:, 1], outer)
+        values, vectors = np.linalg.eigh(block)
+        top = values[:, -1:]
+        null = values <= tolerance * top
+        out = {a: [] for a in range(d)}
+        for i in np.flatnonzero(null.any(axis=1) & (top[:, 0] > 0)):
+            Z = vectors[i][:, null[i]]                      # (d, r) null directions of node i
+            _, _, pivots = scipy.linalg.qr(Z.T, pivoting=True)
+            for a in pivots[:Z.shape[1]]:
+                out[int(a)].append(int(i))
+        return [(np.array(nodes, dtype=np.int64), a) for a, nodes in out.items() if nodes]
 
     def damage(self) -> np.ndarray:
         """Per node: the fraction of its bonds (those of the scene, after its cracks) now broken."""

@@ -3,7 +3,9 @@
 Increment n = 1..N scales every boundary value of the problem (prescribed displacements and forces
 alike) by lambda_n = n / N. At each increment:
 
-1. solve K^0 u = f with the intact bonds (iteration 0, 1, ... of the increment);
+1. solve K^0 u = f with the intact bonds (iteration 0, 1, ... of the increment); when no bond broke
+   since the last solve, K^0 is the same and u is the last solution times the ratio of the load
+   factors (the problem is linear and the loading proportional): no factorization;
 2. the candidates are the intact bonds with stretch s_b > s0_b (tension only);
 3. none: the increment is in equilibrium, go on; else break them by the rule
    * "all": every candidate at once;
@@ -12,12 +14,17 @@ alike) by lambda_n = n / N. At each increment:
    record each with (increment, iteration, stretch, s0), and re-solve (back to 1).
 A bond never heals. The run stops when the body separates (no piece of the intact bond graph joins
 a driving condition, a non-zero displacement or a force, to another displacement condition), with
-one last solve when the pieces are still held (its reaction is the vanishing load), or after the
-last increment. An increment still breaking bonds after `max_iterations` solves stops the run: the
-state so far is kept and `complete` is False (the caller says which field to raise).
+one last solve when the pieces are still held (its reaction is the vanishing load), or when under
+displacement control the reaction of an equilibrium vanishes (below VANISHING times the peak: intact
+bonds may still join the pieces through a linkage whose first-order motion stretches none of them,
+so they carry nothing and never break in the linearized model), or after the last increment. An
+increment still breaking bonds after `max_iterations` solves stops the run: the state so far is
+kept and `complete` is False (the caller says which field to raise).
 
 Pieces held by no condition and carrying no load (fragments cut out by the crack) have their DOFs
-held at zero: with no load their bonds carry no stretch. Every solve goes through a `solver`
+held at zero: with no load their bonds carry no stretch; so are the node-local mechanisms a
+crack leaves (a node whose intact bonds all lie on one line: BondSet.loose_directions), exactly,
+since no stretch or reaction depends on them. Every solve goes through a `solver`
 (default `Level0`: K^0 reassembled from the intact bonds after every `BondChange`, solved by
 solvers.problem.solve); issue 23 section 2 passes one that applies the same change as a low-rank
 update of a coarse level instead.
@@ -36,20 +43,32 @@ from peri_cg.model.pieces import pins_rigid_motion
 
 
 TIE = 1e-12
+VANISHING = 1e-9   # a reaction this small against the peak: separated, though bonds still join the pieces
 
 
 class Level0:
-    """The level-0 solver: K^0 of the intact bonds (reassembled on each change), solved with PETSc."""
+    """The level-0 solver: K^0 of the intact bonds (reassembled on each change), solved with PETSc.
+
+    A crack can leave a mechanism that no node alone shows (a linkage of damaged nodes, a chunk
+    hanging from one node): a null vector z of the free block K_ff. K z = 0 means H z = 0, so no
+    stretch or reaction depends on it, and prescribing u = 0 at DOFs chosen by a pivoted QR of the
+    null basis solves the same problem exactly. When the solve refuses with null pivots the
+    null vectors are found (`mechanisms`: shift-and-invert Lanczos on K_ff, eigenvalues below
+    NULL times the largest diagonal entry) and the solve is repeated with those pins.
+    """
+
+    NULL = 1e-10
 
     def __init__(self, bondset: BondSet, comm):
         self.bondset, self.comm = bondset, comm
         self.K = bondset.stiffness()
         self.factorizations = 0
+        self.mechanism_pins = 0
 
     def update(self, change: BondChange) -> None:
         self.K = self.bondset.stiffness()
 
-    def solve(self, problem, labels: np.ndarray):
+    def _solve(self, problem, labels):
         from peri_cg.coarsening.hierarchy import Level
         from peri_cg.solvers.problem import solve
 
@@ -57,6 +76,50 @@ class Level0:
         level = Level(0, np.arange(body.n_nodes), body.volumes.copy(), self.K, self.bondset.dof, pieces=labels)
         self.factorizations += 1
         return solve(level, problem, self.comm)
+
+    def solve(self, problem, labels):
+        from peri_cg.errors import SingularSystem
+        from peri_cg.solvers.problem import Displacement
+
+        for attempt in range(3):
+            try:
+                return self._solve(problem, labels)
+            except SingularSystem:
+                dofs = self.mechanisms(problem)
+                if attempt == 2 or not len(dofs):
+                    raise
+                self.mechanism_pins += len(dofs)
+                dof = self.bondset.dof
+                extra = [Displacement(f"_linkage_{attempt}_{a}", dofs[dofs % dof == a] // dof,
+                                      [0.0 if b == a else None for b in range(dof)])
+                         for a in range(dof) if np.any(dofs % dof == a)]
+                problem = dataclasses.replace(problem, conditions=list(problem.conditions) + extra)
+
+    def mechanisms(self, problem) -> np.ndarray:
+        """DOFs whose prescription at zero removes the null space of K_ff (empty if none is found)."""
+        import scipy.linalg
+        import scipy.sparse.linalg as sla
+
+        fixed, _ = problem._constraints(lambda nodes: nodes)
+        free = np.setdiff1d(np.arange(self.K.shape[0]), fixed)
+        Kff = self.K[free][:, free].tocsc()
+        scale = float(self.K.diagonal().max())
+        zero_diagonal = free[Kff.diagonal() <= self.NULL * scale]
+        if len(zero_diagonal):
+            return zero_diagonal
+        k = 8
+        while True:
+            k = min(k, Kff.shape[0] - 2)
+            values, vectors = sla.eigsh(Kff, k=k, sigma=-1e-6 * scale, which="LM")
+            null = values <= self.NULL * scale
+            if not null.all() or k >= min(512, Kff.shape[0] - 2):
+                break
+            k *= 2
+        Z = vectors[:, null]
+        if Z.shape[1] == 0:
+            return np.zeros(0, dtype=np.int64)
+        _, _, pivots = scipy.linalg.qr(Z.T, pivoting=True, mode="economic")
+        return np.sort(free[pivots[:Z.shape[1]]])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +151,7 @@ class Result:
     separated: bool = False
     stop: str = ""
     solves: int = 0
+    scaled: int = 0      # increments whose K^0 had not changed: the last solution times the load ratio
     seconds: float = 0.0
     monitor: dict = dataclasses.field(default_factory=dict)
 
@@ -120,7 +184,9 @@ def scaled(problem, factor: float):
     """The problem with every boundary value times `factor`."""
     from peri_cg.solvers.problem import Displacement, Force
 
-    times = lambda values: None if values is None else [None if v is None else factor * float(v) for v in values]  # noqa: E731
+    def times(values):
+        return None if values is None else [None if v is None else factor * float(v) for v in values]
+
     conditions = [Displacement(c.name, c.nodes, times(c.values)) if isinstance(c, Displacement)
                   else Force(c.name, c.nodes, times(c.total), times(c.density)) for c in problem.conditions]
     return dataclasses.replace(problem, conditions=conditions)
@@ -163,32 +229,37 @@ def held_pieces(problem, labels: np.ndarray, points: np.ndarray):
                                                    "support: the body has separated")
 
 
-def with_fragments(problem, fragments):
+def with_fragments(problem, fragments, loose=()):
+    """The problem with the fragments held at zero, and each node-local mechanism's components
+    (BondSet.loose_directions) too where no condition already touches the node."""
     from peri_cg.solvers.problem import Displacement
 
-    if not fragments:
-        return problem
-    nodes = np.concatenate(fragments)
-    return dataclasses.replace(problem, conditions=list(problem.conditions) +
-                               [Displacement("_fragments", nodes, [0.0] * problem.dof)])
+    extra = [Displacement("_fragments", np.concatenate(fragments), [0.0] * problem.dof)] if fragments else []
+    touched = np.unique(np.concatenate([np.atleast_1d(c.nodes) for c in problem.conditions] +
+                                       [np.zeros(0, dtype=np.int64)] + list(fragments)))
+    for nodes, a in loose:
+        nodes = np.setdiff1d(nodes, touched)
+        if len(nodes):
+            extra.append(Displacement(f"_mechanism_{a}", nodes, [0.0 if b == a else None for b in range(problem.dof)]))
+    return dataclasses.replace(problem, conditions=list(problem.conditions) + extra) if extra else problem
 
 
 def run(bondset: BondSet, problem, s0: np.ndarray, settings: Settings, comm, solver=None) -> Result:
     """The quasi-static run of the module docstring; `problem` at lambda = 1 (the scene's values)."""
     t0 = time.perf_counter()
     solver = solver or Level0(bondset, comm)
+    last = None  # (factor, solution, bonds broken) of the last solve
     condition, component, kind = driver(problem, settings.monitor)
     result = Result(monitor={"condition": condition.name, "component": component, "kind": kind})
     points = bondset.body.points
     s0 = np.broadcast_to(np.asarray(s0, dtype=float), (bondset.n_bonds,))
 
     def point(n, it, factor, solution, equilibrium):
-        u = solution.u
+        load = float(solution.forces[condition.name][component])
         if kind == "displacement":
-            displacement, load = factor * float(condition.values[component]), float(solution.forces[condition.name][component])
+            displacement = factor * float(condition.values[component])
         else:
-            nodes = np.atleast_1d(condition.nodes)
-            displacement, load = float(u[nodes, component].mean()), float(solution.forces[condition.name][component])
+            displacement = float(solution.u[np.atleast_1d(condition.nodes), component].mean())
         result.curve.append({"increment": n, "iteration": it, "factor": factor, "displacement": displacement,
                              "load": load, "broken": bondset.n_broken, "equilibrium": equilibrium})
 
@@ -202,8 +273,15 @@ def run(bondset: BondSet, problem, s0: np.ndarray, settings: Settings, comm, sol
             if separated and not solvable:
                 result.separated, result.stop = True, f"increment {n}, iteration {it}: {why}"
                 break
-            solution = solver.solve(with_fragments(loaded, fragments), labels)
-            result.solves += 1
+            if last is not None and last[2] == bondset.n_broken:  # K^0 unchanged: the solution scales with the load
+                ratio = factor / last[0]
+                solution = dataclasses.replace(last[1], u=ratio * last[1].u,
+                                               forces={k: ratio * v for k, v in last[1].forces.items()})
+                result.scaled += 1
+            else:
+                solution = solver.solve(with_fragments(loaded, fragments, bondset.loose_directions()), labels)
+                result.solves += 1
+            last = (factor, solution, bondset.n_broken)
             stretch = bondset.stretch(solution.u)
             over = np.flatnonzero(bondset.intact & (stretch > s0))
             point(n, it, factor, solution, equilibrium=not len(over))
@@ -211,6 +289,12 @@ def run(bondset: BondSet, problem, s0: np.ndarray, settings: Settings, comm, sol
                 result.separated, result.stop = True, f"increment {n}, iteration {it}: {why}"
                 break
             if not len(over):
+                peak = max(abs(c["load"]) for c in result.curve)
+                if kind == "displacement" and bondset.n_broken and abs(result.curve[-1]["load"]) <= VANISHING * peak:
+                    result.separated = True
+                    result.stop = (f"increment {n}, iteration {it}: the reaction vanished ({result.curve[-1]['load']:.3g}"
+                                   f" against the peak {peak:.3g}): the intact bonds still joining the pieces carry "
+                                   f"no load (a linkage whose first-order motion stretches no bond)")
                 break
             if it + 1 >= settings.max_iterations:
                 result.complete = False

@@ -11,6 +11,7 @@ and app/pipeline.py for the runner. A new capability is a stage module and one l
     solve level m        for m in outputs.solve_levels, plus level 0 when invariance is asked
     invariance           every solved level against level 0 (a warning when it misses the tolerance)
     dynamics             level 0 and the [[dynamics.model]] coarse models in time ([dynamics]; never otherwise)
+    damage               a quasi-static crack at level 0 ([damage]; never otherwise)
     stability            SLEPc spectra of every level (outputs.stability; never otherwise)
     error_vs_runtime     every method and knob on the scene's problem against level 0 (outputs.error_vs_runtime)
     refine               rows of the solution operator for outputs.refine.region (explicit S)
@@ -22,7 +23,7 @@ and app/pipeline.py for the runner. A new capability is a stage module and one l
 """
 from __future__ import annotations
 
-from peri_cg.app.stages import dynamics, figures, files, model, refine, report, solve, stability, study
+from peri_cg.app.stages import damage, dynamics, figures, files, model, refine, report, solve, stability, study
 from peri_cg.app.stages.base import NOT_REQUESTED, Context, Remap, Stage, StageRecord, Step, remapped, steps_of
 
 REGISTRY: tuple[Stage, ...] = (
@@ -32,6 +33,7 @@ REGISTRY: tuple[Stage, ...] = (
     solve.SOLVE,
     solve.INVARIANCE,
     dynamics.DYNAMICS,
+    damage.DAMAGE,
     stability.STABILITY,
     study.ERROR_VS_RUNTIME,
     refine.REFINE,

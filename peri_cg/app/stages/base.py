@@ -162,6 +162,7 @@ class Context:
     error_vs_runtime: list | None = None
     recommendation: list | None = None
     dynamics: dict | None = None
+    damage: dict | None = None  # the damage stage's record (report.json "damage", app/stages/damage.py)
     warnings: list = dataclasses.field(default_factory=list)
     notes: list = dataclasses.field(default_factory=list)  # statements that need no action (report "notes")
     files: list = dataclasses.field(default_factory=list)
