@@ -46,7 +46,7 @@ def test_G0_to_s0_is_the_published_relation(dim, plane):
 
 def test_the_energy_count_matches_a_discrete_crack():
     """G0 from the continuum count against the discrete energy of the bonds a straight crack cuts in a
-    2D grid, all at the stretch s0: within the grid's quadrature error (a few per cent at delta = 3h)."""
+    2D grid, all at the stretch s0: within the grid's quadrature error (0.5 per cent at delta = 3.015 h, h = 0.02)."""
     law = BondBased(youngs_modulus=1.0e9)
     body = grid([2.0, 2.0], 0.02, thickness=0.1)
     bonds = find_bonds(body, 3.015 * 0.02)
@@ -57,7 +57,7 @@ def test_the_energy_count_matches_a_discrete_crack():
     energy = 0.5 * np.sum(bset.beta[cut_mask] * (s0 * bset.length[cut_mask]) ** 2)
     assert crossing == np.count_nonzero(cut_mask)
     G = energy / (2.0 * 0.1)  # per crack area: length 2, thickness 0.1
-    assert G == pytest.approx(criteria.energy_release_rate(s0, law, 2, bonds.horizon, 0.1), rel=0.08)
+    assert G == pytest.approx(criteria.energy_release_rate(s0, law, 2, bonds.horizon, 0.1), rel=0.02)  # 0.995
 
 
 def test_laws_without_a_criterion_and_bad_values_are_refused():
@@ -360,3 +360,63 @@ def test_the_iteration_cap_keeps_the_state_and_marks_the_run_incomplete(tmp_path
     assert not report["damage"]["complete"] and "after 2 solves" in report["damage"]["stop"]
     assert any("raise damage.max_iterations" in w for w in report["warnings"])
     assert (tmp_path / "out" / "damage_bonds.csv").exists() and (tmp_path / "out" / "damage.pvd").exists()
+
+
+# --- mechanisms a crack leaves -------------------------------------------------------------------
+
+def test_mechanisms_left_by_broken_bonds_are_pinned_without_changing_any_stretch(comm):
+    """Two nodes A, B cut out of a plate but for the links C - A - B - D: a four-bar linkage (no node
+    alone is loose, so only the null pivots show it), and a node E hanging by bonds along one
+    diagonal line (a node-local mechanism, BondSet.loose_directions). Level0 solves it, and every
+    stretch and reaction equals the minimum-norm least-squares solution's (unique: K z = 0 => H z = 0)."""
+    from peri_cg.solvers.problem import Displacement, Problem
+
+    h = 0.1
+    body = grid([1.2, 0.6], h, thickness=0.1)
+    bonds = find_bonds(body, 1.5 * h)          # nearest and diagonal neighbours
+    bset = BondSet(body, bonds, BondBased(youngs_modulus=1e9))
+    node = lambda x, y: int(np.argmin(np.linalg.norm(body.points - [x, y], axis=1)))  # noqa: E731
+    A, B, C, D, E = node(0.55, 0.35), node(0.65, 0.35), node(0.45, 0.25), node(0.75, 0.25), node(0.25, 0.45)
+    pairs = [tuple(p) for p in bonds.pairs]
+    keep = {tuple(sorted(p)) for p in ((C, A), (A, B), (B, D))}
+    diagonal = {tuple(sorted((E, node(0.15, 0.35)))), tuple(sorted((E, node(0.35, 0.55))))}
+    remove = [b for b, p in enumerate(pairs) if ((A in p or B in p) and p not in keep) or (E in p and p not in diagonal)]
+    bset.remove(remove)
+    x = body.points[:, 0]
+    problem = Problem([Displacement("left", np.flatnonzero(x < 0.1), [0.0, 0.0]),
+                       Displacement("right", np.flatnonzero(x > 1.1), [1e-4, 2e-5])], body.volumes, 2, body.points)
+    assert any(E in nodes for nodes, _ in bset.loose_directions())
+    solver = qs.Level0(bset, comm)
+    labels = bset.pieces()
+    solution = solver.solve(qs.with_fragments(problem, [], bset.loose_directions()), labels)
+    assert solver.mechanism_pins >= 1                       # the linkage needed the null-pivot path
+    K = bset.stiffness().toarray()
+    fixed, values = problem._constraints(lambda nodes: nodes)
+    free = np.setdiff1d(np.arange(K.shape[0]), fixed)
+    u = np.zeros(K.shape[0])
+    u[fixed] = values
+    u[free] = np.linalg.lstsq(K[np.ix_(free, free)], -K[np.ix_(free, fixed)] @ values, rcond=1e-12)[0]
+    scale = np.abs(bset.stretch(u)).max()
+    assert np.abs((bset.stretch(solution.u) - bset.stretch(u))[bset.intact]).max() <= 1e-9 * scale
+    reaction = (K @ u).reshape(-1, 2)[np.flatnonzero(x > 1.1)].sum(axis=0)
+    assert solution.forces["right"] == pytest.approx(reaction, rel=1e-9)
+
+
+def test_load_control_stops_when_the_loaded_piece_comes_loose(comm):
+    """The chain pulled by a force at its end: once the weakest bond breaks, the loaded piece is held
+    by nothing (no equilibrium under load control): the run stops there, with no solve of it."""
+    from peri_cg.solvers.problem import Displacement, Force, Problem
+
+    bset, problem, settings = chain("largest")
+    n = bset.body.n_nodes
+    loaded = Problem([Displacement("left", np.array([0]), [0.0]), Force("right", np.array([n - 1]), total=[1500.0])],
+                     bset.body.volumes, 1, bset.body.points)
+    result = qs.run(bset, loaded, 2e-3, settings, comm)
+    F = 1500.0 * np.array([c["factor"] for c in result.curve])
+    assert [c["load"] for c in result.curve] == pytest.approx(F.tolist())
+    stretch = 1500.0 / (bset.beta * 0.1)
+    assert result.broken[0]["bond"] == int(np.argmax(stretch >= stretch.max() * (1 - 1e-12)))
+    first = int(np.floor(2e-3 / stretch.max() * settings.increments)) + 1
+    assert result.broken[0]["increment"] == first and len(result.broken) == 1
+    assert result.separated and "held by no displacement condition" in result.stop
+    assert result.curve[-1]["increment"] == first and not result.curve[-1]["equilibrium"]
