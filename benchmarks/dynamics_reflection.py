@@ -12,7 +12,9 @@ interface and reflects nothing, so
 
     R(k) = ||u_model(T) - u_level0(T)|| / ||u_level0(0)||   over the nodes x < 300 - 2 delta
 
-is the spurious reflection of each coarse model. The kernel windows and exponential sums are left out: their
+is the spurious reflection of each coarse model; the damped bath at tau = 100, 1000 and 10000 (a sweep).
+Below the table a sentence generated from it names the best passive choice (every model but the exact
+one) per band of wavenumbers, with its numbers, and the best tau. The kernel windows and exponential sums are left out: their
 dense n_c x n_c kernels over the window's support (thousands of steps here) do not fit in memory. Writes DIR/dynamics_reflection.png (default out/) and
 the table to docs/dynamics.md between the reflection markers (unless --no-write).
 """
@@ -44,6 +46,7 @@ DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "dynamics.md"
 COMMAND = ".venv/bin/python benchmarks/dynamics_reflection.py"
 N, INTERFACE, X0, WIDTH, HORIZON = 600, 300, 150.0, 12.0, 3.0
 WAVENUMBERS = (0.1, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.2, 1.4)
+TAUS = (100.0, 1000.0, 10000.0)      # the damped bath's decay times swept
 
 
 def chain():
@@ -76,7 +79,56 @@ def models(s, dt, steps):
             ("craig_bampton", 16, ap.make("craig_bampton", s, 16, by="participation", **options)),
             ("craig_bampton", 64, ap.make("craig_bampton", s, 64, by="participation", **options)),
             ("block_krylov", 32, ap.make("block_krylov", s, 32)),
-            ("damped_bath", 1000.0, ap.make("damped_bath", s, 1000.0, **options))]
+            *[("damped_bath", tau, ap.make("damped_bath", s, tau, **options)) for tau in TAUS]]
+
+
+NAMES = {"exact": "the exact model", "guyan": "Guyan", "craig_bampton": "Craig-Bampton",
+         "block_krylov": "block Krylov", "damped_bath": "the damped bath"}
+
+
+def label(key) -> str:
+    name, parameter = key
+    if name == "damped_bath":
+        return f"{NAMES[name]} (tau = {parameter:g})"
+    return NAMES[name] if parameter == "-" else f"{NAMES[name]} {parameter}"
+
+
+def bands(table, keys) -> str:
+    """The model of `keys` that reflects least at each wavenumber, equal neighbours merged into bands."""
+    best = []
+    for k in WAVENUMBERS:
+        key = min(keys, key=lambda key: table[k][key])
+        if best and best[-1][0] == key:
+            best[-1][1].append(k)
+        else:
+            best.append((key, [k]))
+    parts = []
+    for key, ks in best:
+        values = [table[k][key] for k in ks]
+        span = f"at k h = {ks[0]}" if len(ks) == 1 else f"from k h = {ks[0]} to {ks[-1]}"
+        numbers = f"{values[0]:.1e}" if len(ks) == 1 else f"{min(values):.1e} to {max(values):.1e}"
+        parts.append(f"{span} {label(key)} ({numbers})")
+    return "; ".join(parts)
+
+
+def best_passive(table, n_floating: int) -> str:
+    """Sentences generated from the table: the passive choice (every model but the exact one) that
+    reflects least per band of wavenumbers, the same among the truncated models (fewer auxiliary DOFs
+    than the floating ones: not the bath, which keeps every mode), and the damped-bath tau sweep."""
+    keys = [key for key in table[WAVENUMBERS[0]] if key[0] != "exact"]
+    truncated = [key for key in keys if key[0] != "damped_bath"]
+    baths = [key for key in keys if key[0] == "damped_bath"]
+    worst = {key: max(table[k][key] for k in WAVENUMBERS if k <= 1.2) for key in baths}
+    tau = min(worst, key=worst.get)
+    sweep = ", ".join(f"tau = {key[1]:g}: {worst[key]:.1e}" for key in baths)
+    falls = [np.median([table[k][a] / table[k][b] for k in WAVENUMBERS]) for a, b in zip(baths, baths[1:])]
+    return (f"Least reflection per band (the exact model left out: it reflects round-off): {bands(table, keys)}. "
+            f"Among the truncated models (Guyan, Craig-Bampton, block Krylov: fewer auxiliary DOFs than the "
+            f"{n_floating} floating ones): {bands(table, truncated)}. Damped-bath tau sweep, largest R for "
+            f"k h <= 1.2: {sweep}; the best tau is {'the largest tried, ' if tau == baths[-1] else ''}{tau[1]:g}. "
+            f"R changes by " + " and ".join(f"{f:.2g}x" for f in falls) + " (median over k) from one tau to the next"
+            + (": as 1/tau, since the bath keeps every floating mode, so without its damping it is the exact model "
+               "and what it reflects is its damping, not a truncation." if all(f > 5 for f in falls) else "."))
 
 
 def reflection(x, K, M, s, k, dt, built, level0):
@@ -138,8 +190,9 @@ def main():
     keys = list(table[WAVENUMBERS[0]])
     lines = [f"Reproduce: `{COMMAND}` ({seconds:.0f} s; figure `{path}`). R(k) = ||u_model - u_level0|| / ||u_0|| "
              f"on the nodes left of the interface when the reflection is back at x0 (level 0 reflects nothing).", "",
-             "| k h | " + " | ".join(f"{n} ({p})" for n, p in keys) + " |", "|---:|" + "---:|" * len(keys)]
+             "| k h | " + " | ".join(f"{n} ({p:g})" if isinstance(p, float) else f"{n} ({p})" for n, p in keys) + " |", "|---:|" + "---:|" * len(keys)]
     lines += [f"| {k} | " + " | ".join(f"{table[k][key]:.1e}" for key in keys) + " |" for k in WAVENUMBERS]
+    lines += ["", best_passive(table, len(s.floating))]
     text = "\n".join(lines)
     print(text)
     if not args.no_write:

@@ -330,6 +330,7 @@ BAD = [
     (with_damage(max_iterations=0), "damage.max_iterations: must be an integer >= 1"),
     (with_damage(rule="smallest"), "damage.rule: 'smallest' is not one of"),
     (with_damage(monitor="middle"), "damage.monitor: 'middle' is no [[boundary]] region"),
+    (with_damage(unbreakable=["grip"]), "damage.unbreakable[0]: 'grip' is no [[region]]"),
 ]
 
 

@@ -8,7 +8,8 @@
                              coordinates, increment, iteration, its stretch and s0
     damage/damage_<n>.vtu    displacement, damage (fraction of each node's bonds broken) and material at the
                              end of increment n; damage.pvd the ParaView series (timestep = increment)
-    damage_crack.png         the body's nodes coloured by damage, the broken bonds drawn over it (1D: damage along x)
+    damage_crack.png         the body's nodes coloured by damage, the broken bonds drawn over it and the scene's
+                             [[crack]] segments in black (1D: damage along x)
 """
 from __future__ import annotations
 
@@ -57,7 +58,8 @@ def write_outputs(context, bondset, result) -> list[str]:
         entries.append((n, name))
     write("damage.pvd", lambda path: io.write_pvd(path, entries))
     write("damage_curve.png", lambda path: curve_figure(result, path))
-    write("damage_crack.png", lambda path: crack_figure(bondset, result, path, context.scene.name))
+    cracks = getattr(context.model, "cracks", [])
+    write("damage_crack.png", lambda path: crack_figure(bondset, result, path, context.scene.name, cracks))
     return names
 
 
@@ -98,7 +100,8 @@ def curve_figure(result, path: str) -> None:
     _save(plt, fig, path)
 
 
-def crack_figure(bondset, result, path: str, title: str) -> None:
+def crack_figure(bondset, result, path: str, title: str, cracks=()) -> None:
+    """The damage of every node, the broken bonds (red) and the scene's own 2D cracks (black)."""
     from matplotlib.collections import LineCollection
 
     plt = _pyplot()
@@ -123,9 +126,12 @@ def crack_figure(bondset, result, path: str, title: str) -> None:
         if len(broken):
             ax.add_collection(LineCollection(np.stack([p[broken[:, 0], :2], p[broken[:, 1], :2]], axis=1),
                                              colors="red", linewidths=0.3, alpha=0.35, zorder=2))
+        for crack in cracks:
+            if hasattr(crack, "a") and hasattr(crack, "b"):
+                ax.plot([crack.a[0], crack.b[0]], [crack.a[1], crack.b[1]], "k-", lw=1.5, zorder=4)
         fig.colorbar(art, ax=ax, label="damage (fraction of bonds broken)")
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-    ax.set_title(f"{title}: crack path, {len(result.broken)} broken bonds (red)", fontsize=9)
+    ax.set_title(f"{title}: crack path, {len(result.broken)} broken bonds (red), the scene's cracks (black)", fontsize=9)
     _save(plt, fig, path)
