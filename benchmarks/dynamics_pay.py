@@ -14,8 +14,10 @@ each twice: "before" = every model at level 0's step (`dynamics.step = "common"`
 fixed-interface decomposition charged to every model that uses it, Craig-Bampton lowest taken from
 the whole decomposition (the code before issue 22); "after" = each model at its own step
 (`step = "own"`, dt_fraction 0.5 of its own limit), the decomposition shown once as shared,
-Craig-Bampton lowest computing only its own k modes (SLEPc above 256 floating DOFs). Cost = run seconds per simulated time over
-level 0's (one BLAS thread; the machine is shared, so timings vary by about 30 %). Writes the tables
+Craig-Bampton lowest computing only its own k modes (SLEPc above 256 floating DOFs). Cost = run seconds
+per simulated time over level 0's (one BLAS thread; the machine is shared with other jobs, so these vary
+by 30 % to 2x between runs); work = the numbers a step reads (study.step_work) per simulated time over
+level 0's, which no clock disturbs. Writes the tables
 to docs/dynamics.md between the markers dynamics-pay (unless --no-write).
 """
 from __future__ import annotations
@@ -96,8 +98,9 @@ def run(data: dict, step: str) -> dict:
 
 def table(before: dict, after: dict) -> str:
     lines = ["| model | knob | level | dt / dt0 | steps | set-up s before | set-up s after (+ shared) | "
-             "cost / time before (x level 0) | cost / time after (x level 0) | error long before | error long after |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "cost / time before (x level 0) | cost / time after (x level 0) | work / time before | work / time after | "
+             "error long before | error long after |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     dt0 = after["dt"]
     for b, a in zip(before["rows"], after["rows"]):
         name = a.get("label") or a["method"]
@@ -105,7 +108,8 @@ def table(before: dict, after: dict) -> str:
         shared = f" (+ {a['shared_setup_seconds']:.2f})" if a.get("shared_setup_seconds") else ""
         lines.append(f"| {name} | {a['parameter']} | {a['level']} | {a['dt'] / dt0:.2f} | {a['steps']} | "
                      f"{charged:.3f} | {a['setup_seconds']:.3f}{shared} | {b['cost_ratio']:.2f} | "
-                     f"{a['cost_ratio']:.2f} | {b['error_long']:.2e} | {a['error_long']:.2e} |")
+                     f"{a['cost_ratio']:.2f} | {b['work_ratio']:.3f} | {a['work_ratio']:.3f} | {b['error_long']:.2e} | "
+                     f"{a['error_long']:.2e} |")
     return "\n".join(lines)
 
 

@@ -95,6 +95,7 @@ def test_own_step_agrees_with_the_common_step_to_the_time_error(exact_chain):
         assert own.dt > 1.5 * common.dt and own.steps < common.steps
         assert own.dt == pytest.approx(fraction * own.critical_step, rel=1e-12)
         assert own.cost_ratio > 0 and own.seconds_per_time > 0
+        assert own.work_ratio == pytest.approx(common.work_ratio * common.dt / own.dt, rel=1e-12)
         diff = np.abs(rows["own"][1] - rows["common"][1]).max() / np.abs(rows["common"][1]).max()
         assert abs(own.error_long - common.error_long) <= 2 * diff + 1e-12
         gaps.append(diff)

@@ -19,6 +19,9 @@ linear interpolation in time to level 0's times, and measured:
     dt, steps                 the model's step and its steps to level 0's end time
     seconds_per_time          the run's seconds per unit of simulated time (what a coarse model must save)
     cost_ratio                seconds_per_time / level 0's
+    work_ratio                the same from counted work instead of clocks (machine-independent): stored
+                              entries of K, of the mass solve (n lumped, n^2 dense) and of C, plus a memory
+                              term's stored numbers, per step, over dt, against level 0's (`step_work`)
     shared_setup_seconds      an eigendecomposition shared by several models of a level (charged once:
                               not in setup_seconds, shown here on every row that uses it)
 """
@@ -35,11 +38,12 @@ from peri_cg.dynamics import kernels as kr
 from peri_cg.dynamics.integrators import History
 from peri_cg.dynamics.loads import Load
 from peri_cg.dynamics.systems import LinearSystem
+from peri_cg.linalg.blocks import to_arrays
 
 COLUMNS = ("method", "parameter", "level", "n_aux", "setup_seconds", "seconds_per_step", "memory_bytes",
            "error_short", "error_long", "energy_drift", "energy_loss", "critical_step")
 PAY_COLUMNS = ("method", "parameter", "level", "dt", "steps", "setup_seconds", "shared_setup_seconds",
-               "seconds_per_time", "cost_ratio", "memory_bytes", "error_short", "error_long")
+               "seconds_per_time", "cost_ratio", "work_ratio", "memory_bytes", "error_short", "error_long")
 SAME_STEP = 1e-9      # a limit within this of level 0's: run at level 0's step (the same comparison times)
 
 
@@ -62,6 +66,7 @@ class Row:
     seconds_per_time: float = float("nan")
     cost_ratio: float = float("nan")
     shared_setup_seconds: float = 0.0
+    work_ratio: float = float("nan")
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -88,6 +93,16 @@ def resample(history: History, times: np.ndarray) -> History:
     return History(np.asarray(times, float), observed, energy)
 
 
+def step_work(system: LinearSystem) -> float:
+    """Numbers a central-difference step reads: K's stored entries, the mass solve's (n for a lumped
+    mass, n^2 for a dense one's inverse), C's (n^2) and a memory term's stored numbers."""
+    arrays = to_arrays(system.K)
+    work = float(np.asarray(arrays.get("K_data", arrays.get("K"))).size)
+    work += system.n if system.lumped else system.n ** 2
+    work += 0 if system.C is None else 2 * system.n ** 2
+    return work + (0 if system.memory is None else system.memory.memory_bytes / 8)
+
+
 def energy_loss(history: History) -> float:
     e = history.energy
     held = sum(e[name][-1] for name in ("dissipated", "absorbed") if name in e)
@@ -110,6 +125,7 @@ class Runner:
     step: str = "common"             # "own": each model at `fraction` times its own limit; "common": level 0's dt
     fraction: float | None = None    # dt / level 0's limit (own steps); None: taken from the level-0 system
     seconds_per_time0: float | None = None   # level 0's (cost_ratio); set by level0()
+    work_per_time0: float | None = None      # level 0's (work_ratio); set by level0()
     native: History | None = None    # the latest row's run with energies at its own step
     integrator_of: object = None     # the latest row's integrator (its own dt)
 
@@ -151,13 +167,15 @@ class Runner:
         history, self.last = resample(history, times), resample(energies, times)
         ref = history.observed if self.reference is None else self.reference.observed
         limit = system.critical_step() if system.memory is None and self.integrator.order == 2 else float("nan")
-        per_time = per_step / dt
+        per_time, work = per_step / dt, step_work(system) / dt
         if self.seconds_per_time0 is None:
             self.seconds_per_time0 = per_time
+        if self.work_per_time0 is None:
+            self.work_per_time0 = work
         return Row(method, parameter, level, n_aux, setup, per_step, memory_bytes,
                    trajectory_error(history.observed, ref, self.short + 1),
                    trajectory_error(history.observed, ref, self.steps + 1), energies.drift(), energy_loss(energies),
-                   limit, dt, steps, per_time, per_time / self.seconds_per_time0, shared)
+                   limit, dt, steps, per_time, per_time / self.seconds_per_time0, shared, work / self.work_per_time0)
 
     def level0(self, system: LinearSystem, coarse: np.ndarray) -> Row:
         """The reference row: level 0 observed at the retained DOFs."""
@@ -167,7 +185,7 @@ class Runner:
         self.reference, _ = self.timed(system, self.load)
         K = system.K
         memory = int(getattr(K, "data", K).nbytes + getattr(K, "indices", np.zeros(0)).nbytes + system.M.nbytes)
-        self.seconds_per_time0 = None
+        self.seconds_per_time0 = self.work_per_time0 = None
         return self.row("level 0", "-", system, self.load, 0.0, 0, memory, 0)
 
     def coarse(self, build: Callable[[], ap.Coarse], extra_setup: float = 0.0, shared: float = 0.0) -> Row:

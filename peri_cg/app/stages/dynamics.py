@@ -223,6 +223,7 @@ def run_dynamics(context: Context) -> None:
     for m in sorted({m for spec in settings["models"] for m in spec["levels"]}):
         s = kr.level_split(hierarchy, m, system, free)
         level_runner = Runner(integrator, load, steps, short, level=m, seconds_per_time0=rows[0].seconds_per_time,
+                              work_per_time0=runner.work_per_time0,
                               reference=History(reference.times, reference.observed[:, s.coarse]), **pace)
         for spec in (spec for spec in settings["models"] if m in spec["levels"]):
             spec = dict(spec, passivity_steps=settings.get("passivity_steps", 2000))
