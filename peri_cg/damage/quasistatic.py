@@ -68,14 +68,18 @@ class Level0:
     def update(self, change: BondChange) -> None:
         self.K = self.bondset.stiffness()
 
-    def _solve(self, problem, labels):
+    def level(self, labels=None):
+        """Level 0 with the current K^0 (and the pieces `labels`, when given)."""
         from peri_cg.coarsening.hierarchy import Level
-        from peri_cg.solvers.problem import solve
 
         body = self.bondset.body
-        level = Level(0, np.arange(body.n_nodes), body.volumes.copy(), self.K, self.bondset.dof, pieces=labels)
+        return Level(0, np.arange(body.n_nodes), body.volumes.copy(), self.K, self.bondset.dof, pieces=labels)
+
+    def _solve(self, problem, labels):
+        from peri_cg.solvers.problem import solve
+
         self.factorizations += 1
-        return solve(level, problem, self.comm)
+        return solve(self.level(labels), problem, self.comm)
 
     def solve(self, problem, labels):
         from peri_cg.errors import SingularSystem
@@ -100,7 +104,7 @@ class Level0:
         import scipy.linalg
         import scipy.sparse.linalg as sla
 
-        fixed, _ = problem._constraints(lambda nodes: nodes)
+        fixed, _ = problem.constraints(self.level())
         free = np.setdiff1d(np.arange(self.K.shape[0]), fixed)
         Kff = self.K[free][:, free].tocsc()
         scale = float(self.K.diagonal().max())
