@@ -339,6 +339,9 @@ BAD = [
      "material[0].law: a bond-stretch criterion for law 'lps' is not implemented"),
     (dict(with_damage(), material=[{"name": "m", "law": "diffusion", "conductivity": 1.0}]),
      "material[0].law: a diffusion law has no bond stretch"),
+    (dict(with_damage(), crack=[{"segment": [[0.15, -0.01], [0.15, 0.16]]}],  # cut through before any load
+          boundary=[{"region": "left", "displacement": [0.0, 0.0]}, {"region": "right", "force": [1e3, 0.0]}]),
+     "boundary: level 0: piece 1 of the body"),
 ], ids=lambda v: v if isinstance(v, str) else "")
 def test_bad_damage_input_is_one_line_the_same_for_check_and_run(tmp_path, scene, message):
     results = [run_scene(tmp_path / command, scene, command) for command in ("check", "run")
@@ -346,7 +349,7 @@ def test_bad_damage_input_is_one_line_the_same_for_check_and_run(tmp_path, scene
     for code, err in results:
         lines = [line for line in err.splitlines() if line.startswith("peri-cg: error:")]
         assert code == 2 and len(lines) == 1 and message in lines[0], err
-        assert any(word in lines[0] for word in ("give", "use", "add", "e.g.", "not allowed", "is not one of"))  # names the fix
+        assert any(word in lines[0] for word in ("give", "use", "add", "e.g.", "not allowed", "is not one of", "prescribe"))  # names the fix
     same = [err.splitlines()[-1].split("scene.toml: ", 1)[1] for _, err in results]
     assert same[0] == same[1]
     assert not (tmp_path / "run" / "out" / "report.json").exists()

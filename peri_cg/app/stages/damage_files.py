@@ -112,7 +112,7 @@ def crack_figure(bondset, result, path: str, title: str, cracks=()) -> None:
         fig, ax = plt.subplots(figsize=(7.0, 2.6))
         ax.plot(p[:, 0], damage, ".-", ms=3)
         ax.set_xlabel("x [m]")
-        ax.set_ylabel("damage (fraction of bonds broken)")
+        ax.set_ylabel("damage (bonds broken)")
     else:
         span = np.ptp(p[:, :2], axis=0)
         width = 7.0
@@ -133,5 +133,6 @@ def crack_figure(bondset, result, path: str, title: str, cracks=()) -> None:
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
-    ax.set_title(f"{title}: crack path, {len(result.broken)} broken bonds (red), the scene's cracks (black)", fontsize=9)
+    what = "damage along the bar" if body.dim == 1 else "crack path: broken bonds red, the scene's cracks black"
+    ax.set_title(f"{title}: {len(result.broken)} broken bonds; {what}", fontsize=9)
     _save(plt, fig, path)
