@@ -424,3 +424,25 @@ def test_load_control_stops_when_the_loaded_piece_comes_loose(comm):
     assert result.broken[0]["increment"] == first and len(result.broken) == 1
     assert result.separated and "held by no displacement condition" in result.stop
     assert result.curve[-1]["increment"] == first and not result.curve[-1]["equilibrium"]
+
+
+def test_a_refused_solve_after_bonds_broke_keeps_the_state_and_marks_the_run_incomplete(comm):
+    from peri_cg.errors import SingularSystem
+
+    bset, problem, settings = chain("all")
+
+    class Refusing(qs.Level0):
+        def solve(self, problem, labels):
+            if self.bondset.n_broken:
+                raise SingularSystem("level 0: MUMPS found 1 null pivot(s)")
+            return super().solve(problem, labels)
+
+    result = qs.run(bset, problem, 2e-3, settings, comm, solver=Refusing(bset, comm))
+    assert not result.complete and "the solve refused" in result.stop and result.broken and result.frames
+    class Always(qs.Level0):
+        def solve(self, problem, labels):
+            raise SingularSystem("level 0: MUMPS found 1 null pivot(s)")
+
+    fresh = chain("all")[0]
+    with pytest.raises(SingularSystem):  # before any bond breaks the error is the scene's own
+        qs.run(fresh, problem, 2e-3, settings, comm, solver=Always(fresh, comm))

@@ -19,7 +19,8 @@ displacement control the reaction of an equilibrium vanishes (below VANISHING ti
 bonds may still join the pieces through a linkage whose first-order motion stretches none of them,
 so they carry nothing and never break in the linearized model), or after the last increment. An
 increment still breaking bonds after `max_iterations` solves stops the run: the state so far is
-kept and `complete` is False (the caller says which field to raise).
+kept and `complete` is False (the caller says which field to raise); so is a solve the solver
+refuses once bonds have broken (a mechanism its pins did not remove).
 
 Pieces held by no condition and carrying no load (fragments cut out by the crack) have their DOFs
 held at zero: with no load their bonds carry no stretch; so are the node-local mechanisms a
@@ -38,7 +39,7 @@ import numpy as np
 
 from peri_cg.damage.bondset import BondChange, BondSet
 from peri_cg.damage.criteria import RULES
-from peri_cg.errors import InputError
+from peri_cg.errors import InputError, SingularSystem
 from peri_cg.model.pieces import pins_rigid_motion
 
 
@@ -82,7 +83,6 @@ class Level0:
         return solve(self.level(labels), problem, self.comm)
 
     def solve(self, problem, labels):
-        from peri_cg.errors import SingularSystem
         from peri_cg.solvers.problem import Displacement
 
         for attempt in range(3):
@@ -283,7 +283,14 @@ def run(bondset: BondSet, problem, s0: np.ndarray, settings: Settings, comm, sol
                                                forces={k: ratio * v for k, v in last[1].forces.items()})
                 result.scaled += 1
             else:
-                solution = solver.solve(with_fragments(loaded, fragments, bondset.loose_directions()), labels)
+                try:
+                    solution = solver.solve(with_fragments(loaded, fragments, bondset.loose_directions()), labels)
+                except SingularSystem as error:
+                    if not bondset.n_broken:  # the scene's own problem: its error as it is
+                        raise
+                    result.complete = False
+                    result.stop = f"increment {n}, iteration {it}: the solve refused: {error}"
+                    break
                 result.solves += 1
             last = (factor, solution, bondset.n_broken)
             stretch = bondset.stretch(solution.u)

@@ -104,8 +104,10 @@ def run_damage(context: Context) -> None:
     record["files"] = write_outputs(context, bondset, result)
     context.damage = record
     if not result.complete:
-        context.warn(f"damage: the run is incomplete: {result.stop}; the state so far is written; raise "
-                     f"damage.max_iterations or use more damage.increments (smaller load steps)")
+        fix = ("the crack left a mechanism the level-0 solver's pins did not remove (docs/damage.md section 3); "
+               "a finer grid or a larger horizon factor gives the damaged nodes more bonds" if "refused" in result.stop
+               else "raise damage.max_iterations or use more damage.increments (smaller load steps)")
+        context.warn(f"damage: the run is incomplete: {result.stop}; the state so far is written; {fix}")
 
 
 def markdown(report: dict) -> list[str]:
