@@ -81,6 +81,7 @@ def test_the_exact_coarse_run_breaks_level_0s_bonds_in_level_0s_order(comm, incl
     # one hierarchy, one Schur complement, one K_ff factorization: every change an update
     assert solver.hierarchy.counts["schur_from_level0"] == 1 and solver.hierarchy.counts["factorizations"] == 1
     assert solver.factorizations == 1 and solver.counts["changes"] > 1   # X = K_ff^-1, never refactored
+    assert solver.counts["bordered"] > 0.8 * solver.counts["solves"]     # the capacitance's factor, bordered
     # the kept region grew (by updates) and covers every broken bond and every bond its certificate flagged
     pairs = bset.bonds.pairs
     assert solver.counts["grown"] > 0 and solver.kept[pairs[~bset.intact]].all()

@@ -13,6 +13,12 @@ and on D (which holds P) it is a small dense system in x = u_D and lambda:
     [ I + Q Delta_DD   -Q E_P ] [x     ]   [ y_D - Q Delta_Dp g ]
     [ E_P^T             0     ] [lambda] = [ 0                  ],     Q = (K_0^-1)_DD.
 
+Without pins (every solve but the last few of a run) the same update is kept in bond form, the
+Woodbury capacitance C = diag(1/beta) - H_D Q H_D^T (r broken bonds) with its Cholesky factor
+grown by a bordered block per change (O(r^2) per bond, never refactored): t = C^-1 (H y) and
+w = H_D^T t. C is positive definite while the damaged problem is; a pivot that is not (a mechanism)
+switches to the system above for the rest of the run.
+
 Q grows by one column per DOF joining D, computed once (`columns`); the refined solution is one
 more application of K_0^-1 to b + w, w = -Delta_DD x - Delta_Dp g + E_P lambda (`full`). Both are
 exact (round-off only): every stretch is level 0's. A mechanism shows as a null pivot of the small
@@ -54,7 +60,12 @@ class LowRank(qs.Level0):
         self.dpos = np.full(self.n, -1, dtype=np.int64)
         self.Q = np.zeros((0, 0))
         self.scale = float(self.K0.diagonal().max())
-        self.counts = {"changes": 0, "solves": 0, "columns": 0, "block_solves": 0, "largest_system": 0}
+        self.Hd = sp.csr_matrix((0, self.n))   # rows h_b of the broken bonds, off p
+        self.Hp = sp.csr_matrix((0, len(self.p)))
+        self.L = np.zeros((0, 0))              # Cholesky factor of the capacitance C
+        self.spd = True
+        self.counts = {"changes": 0, "solves": 0, "columns": 0, "block_solves": 0, "largest_system": 0,
+                       "bordered": 0, "dense": 0}
         self.times = {"setup": 0.0, "columns": 0.0, "small": 0.0, "refine": 0.0}
 
     # --- what a subclass provides ---------------------------------------------------------------
@@ -82,6 +93,42 @@ class LowRank(qs.Level0):
         self.delta = sp.csr_matrix(self.delta + change.delta())
         self.counts["changes"] += 1
         self.need(self.bond_dofs(change.pairs))
+        if self.spd:
+            t0 = time.perf_counter()
+            self.border(change)
+            self.times["small"] += time.perf_counter() - t0
+
+    def border(self, change: BondChange) -> None:
+        """The capacitance's Cholesky factor bordered by the new bonds' rows."""
+        H = sp.csr_matrix(change.H)
+        Hp = sp.csr_matrix(H[:, self.p])
+        Hn_full = sp.csr_matrix(H.multiply(~self.is_p[None, :]))
+        D = self.D
+        new_D = sp.csr_matrix(Hn_full[:, D])
+        X = np.asarray(new_D @ self.Q)                              # (Q H_n^T)^T
+        C_nn = np.diag(1.0 / change.beta) - np.asarray(new_D @ X.T)
+        r = self.L.shape[0]
+        if r:
+            C_on = -np.asarray(sp.csr_matrix(self.Hd[:, D]) @ X.T)
+            ell = scipy.linalg.solve_triangular(self.L, C_on, lower=True, check_finite=False)
+            S = C_nn - ell.T @ ell
+        else:
+            ell, S = np.zeros((0, len(change.beta))), C_nn
+        try:
+            Ls = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            Ls = None
+        if Ls is None or np.min(np.diag(Ls) ** 2 / np.diag(C_nn)) <= PIVOT:
+            self.spd = False
+            return
+        k = len(change.beta)
+        L = np.zeros((r + k, r + k))
+        L[:r, :r] = self.L
+        L[r:, :r] = ell.T
+        L[r:, r:] = Ls
+        self.L = L
+        self.Hd = sp.vstack([self.Hd, Hn_full]).tocsr()
+        self.Hp = sp.vstack([self.Hp, Hp]).tocsr()
 
     def bond_dofs(self, pairs: np.ndarray) -> np.ndarray:
         nodes = np.unique(np.asarray(pairs).ravel())
@@ -122,7 +169,16 @@ class LowRank(qs.Level0):
         y = self.intact_at(b, g)
         D, k = self.D, len(self.D)
         w = np.zeros(k)
-        if k:
+        if k and self.spd and not len(P):
+            t1 = time.perf_counter()
+            HD = sp.csr_matrix(self.Hd[:, D])
+            rhs = HD @ y + (self.Hp @ g if len(self.p) else 0.0)
+            t = scipy.linalg.cho_solve((self.L, True), rhs, check_finite=False)
+            w = HD.T @ t
+            self.counts["bordered"] += 1
+            self.times["small"] += time.perf_counter() - t1
+        elif k:
+            self.counts["dense"] += 1
             t1 = time.perf_counter()
             dd = self.delta[D][:, D].toarray()
             dp = self.delta[D][:, self.p] @ g if len(self.p) else np.zeros(k)
