@@ -259,7 +259,7 @@ FILE_CASES = [
                             {"name": "far", "box": [[0.09, -1.0], [1.0, 1.0]]}],
                     boundary=[{"region": "left", "displacement": [0.0, 0.0]},
                               {"region": "far", "displacement": ["free", 0.0]}]), 2,
-     ["no stiffness", "nodes [1]"]),
+     ["body", "lie on a line, one node thick", "no stiffness across it"]),  # issue 21: refused at build
     (lambda p: text_scene(p, ["0 0 0 1 0.0025", "0.05 0 0 1 nan"]), 2, ["line", "not a finite number"]),
 ]
 

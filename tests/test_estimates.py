@@ -14,6 +14,7 @@ import copy
 import json
 import os
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -38,14 +39,20 @@ def estimated(path: str) -> list[dict]:
     return resources.estimates(runner.plan, model, runner.level_sizes(model), runner.plan.coarsening.method)
 
 
+# The run is started by a small launcher process that forks it and reports its rusage: Linux keeps
+# ru_maxrss across execve, so a child forked straight from this (large) test process would report
+# at least this process's own peak.
+LAUNCHER = ("import os, sys\npid = os.fork()\nif pid == 0:\n    os.execv(sys.argv[1], sys.argv[1:])\n"
+            "_, status, usage = os.wait4(pid, 0)\nprint(usage.ru_maxrss)\nsys.exit(os.waitstatus_to_exitcode(status))")
+
+
 def measured(path: str, out: Path) -> dict:
-    child = subprocess.Popen([str(REPO / ".venv" / "bin" / "peri-cg"), "run", path, "--out", str(out), "--quiet"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=REPO)
-    _, status, usage = os.wait4(child.pid, 0)
-    assert status == 0, child.stderr.read().decode()[-2000:]
+    done = subprocess.run([sys.executable, "-c", LAUNCHER, str(REPO / ".venv" / "bin" / "peri-cg"), "run", path,
+                           "--out", str(out), "--quiet"], capture_output=True, text=True, cwd=REPO)
+    assert done.returncode == 0, done.stderr[-2000:]
     report = json.loads((out / "report.json").read_text())
-    return {"peak": usage.ru_maxrss * 1024.0, "stages": {s["name"]: s["seconds"] for s in report["stages"] if s["ran"]},
-            "report": report}
+    return {"peak": int(done.stdout.strip().splitlines()[-1]) * 1024.0,
+            "stages": {s["name"]: s["seconds"] for s in report["stages"] if s["ran"]}, "report": report}
 
 
 def dynamics_scene(**change) -> dict:

@@ -109,13 +109,18 @@ def test_unused_options_is_petsc_s_own_list(PETSc):
 
 
 def test_known_options_come_from_petsc_help(PETSc):
-    from peri_cg.app.environment import known_options
-
-    known = known_options()
+    """In a fresh process, as the CLI calls it (PETSc prints an object's -help once per process, so
+    inside a test session that already set up solvers the capture can be partial)."""
+    program = ("import json, petsc4py; petsc4py.init([]); from petsc4py import PETSc; "
+               "from peri_cg.app.environment import known_options; known = known_options(); "
+               "print(json.dumps([known, PETSc.Options().hasName('help')]))")
+    done = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    known, help_left = json.loads(done.stdout.strip().splitlines()[-1])
     for name in ("ksp_type", "ksp_rtol", "pc_type", "pc_factor_mat_solver_type", "mat_mumps_icntl_14", "eps_nev",
                  "st_type", "log_view"):
         assert name in known, name
-    assert not PETSc.Options().hasName("help")  # the -help it set for the capture is gone
+    assert not help_left  # the -help it set for the capture is gone
 
 
 @pytest.mark.parametrize("name, nearest", [

@@ -319,13 +319,21 @@ def dynamics(report: dict) -> list[str]:
                  f"{d['steps']} steps to t = {d['end_time']:.4e}, {d['free_dofs']} free level-0 DOFs; errors at "
                  f"the retained DOFs over the short window ({d['short_window_steps']} steps) and the whole run "
                  f"(dynamics_history.csv/.png, dynamics_energy.csv/.png, dynamics_*.pvd):", "",
-             "| approximation | knob | level | set-up s | s/step | memory bytes | error short | error long | "
-             "energy drift |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "| approximation | knob | level | dt | steps | set-up s | s per simulated s | cost vs level 0 | "
+             "work vs level 0 | memory bytes | error short | error long | energy drift |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    number = lambda value, form: "-" if value is None else format(value, form)  # noqa: E731
     for r in d["rows"]:
         lines.append(f"| {r.get('model', r['method'])} | {r.get('knob', r['parameter'])} | {r['level']} | "
-                     f"{r['setup_seconds']:.3f} | "
-                     f"{r['seconds_per_step']:.2e} | {r['memory_bytes']} | {r['error_short']:.2e} | "
-                     f"{r['error_long']:.2e} | {r['energy_drift']:.1e} |")
+                     f"{number(r.get('dt', d['dt']), '.3e')} | {r.get('steps', d['steps'])} | "
+                     f"{r['setup_seconds']:.3f} | {number(r.get('seconds_per_time'), '.3g')} | "
+                     f"{number(r.get('cost_ratio'), '.3g')} | {number(r.get('work_ratio'), '.3g')} | "
+                     f"{r['memory_bytes']} | {r['error_short']:.2e} | {r['error_long']:.2e} | "
+                     f"{r['energy_drift']:.1e} |")
+    shared = {r["level"]: r["shared_setup_seconds"] for r in d["rows"] if r.get("shared_setup_seconds")}
+    if shared:
+        lines += ["", "Shared set-up (each level's fixed-interface eigendecomposition, computed once and charged to "
+                      "no model): " + ", ".join(f"level {m} {t:.3f} s" for m, t in sorted(shared.items()))]
     if d.get("error_vs_runtime"):
         level0 = d["error_vs_runtime"][0]["run_seconds"]
         lines += ["", "Dynamic error against run time (set-up + steps x s/step; dynamics_error_vs_runtime.json, "
