@@ -133,7 +133,9 @@ def closest(rows: list[dict], key: str, bound: float, what: str, other: str) -> 
     """Of the rows with `key` <= bound, the best by `other`; without any, the best by `key`."""
     within = [r for r in rows if r[key] <= bound]
     r = min(within or rows, key=lambda r: r[other] if within else r[key])
-    numbers = f"{r['error_long']:.2e} at {1 / r['cost_ratio']:.1f}x less cost"
+    ratio = r["cost_ratio"]
+    cost = f"{1 / ratio:.1f}x less cost" if ratio <= 1 else f"{ratio:.1f}x level 0's cost (more)"
+    numbers = f"{r['error_long']:.2e} at {cost}"
     if within:
         best = "cheapest" if other == "cost_ratio" else "most accurate"
         return f"the {best} within the {what}, {label(r)}, has {numbers}"
