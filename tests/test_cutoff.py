@@ -86,16 +86,21 @@ def test_smooth_pulse_below_sharp_above_as_guyan_measures(bar):
     assert not sharp.below and sharp.ratio > 1.0
     assert smooth_error < 1e-2 < 0.1 < sharp_error, (smooth_error, sharp_error)
     assert smooth.sentence().startswith("the load's spectrum (99 % below ")
-    assert "lies below level 1's cut-off" in smooth.sentence() and "can be accurate" in smooth.sentence()
+    assert "lies well below level 1's cut-off" in smooth.sentence() and "can be accurate" in smooth.sentence()
+    assert smooth.static_error == smooth.ratio**2 and smooth_error <= 3 * smooth.static_error
     assert "no coarse model of this level can be both cheap and accurate" in sharp.sentence()
     assert sharp.as_dict()["below"] is False and sharp.as_dict()["sentence"] == sharp.sentence()
 
 
 def test_the_sentences():
     """One line each, numbers with two digits and a plain exponent."""
+    assert cutoff.Case(3, 9.1e3, 7.2e4).sentence() == (
+        "the load's spectrum (99 % below 9.1e3 rad/s) lies well below level 3's cut-off 7.2e4 rad/s: "
+        "coarse models can be accurate (static condensation about 2e-02)")
     assert cutoff.Case(3, 2.1e4, 8.7e4).sentence() == (
-        "the load's spectrum (99 % below 2.1e4 rad/s) lies below level 3's cut-off 8.7e4 rad/s: "
-        "coarse models can be accurate")
+        "the load's spectrum (99 % below 2.1e4 rad/s) lies below level 3's cut-off 8.7e4 rad/s but near it "
+        "(ratio 0.24): static condensation errs about 6e-02; accuracy needs the floating block's modes "
+        "(craig_bampton, block_krylov) or a finer level")
     assert cutoff.Case(3, 6.1e5, 7.2e4).sentence() == (
         "the load's spectrum (99 % below 6.1e5 rad/s) excites frequencies above level 3's cut-off 7.2e4 rad/s: "
         "no coarse model of this level can be both cheap and accurate")

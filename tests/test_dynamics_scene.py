@@ -56,6 +56,30 @@ def test_exact_coarse_dynamics_equals_level_0_and_the_files_exist(bar_run):
     assert "| exact | - | 2 |" in (out / "report.md").read_text()  # the scene's name (issue 22 item 7)
 
 
+def test_each_level_says_which_case_the_load_is_in(bar_run):
+    """report.json's dynamics.cases: the pulse's spectrum against each level's cut-off (the floating
+    block's lowest frequency), recomputed here with a dense eigh, and the sentence among the notes.
+    The bar's pulse (width 5e-6 s) lies below both levels' cut-offs but near them (ratios 0.47 and
+    0.69): Guyan's long-window errors are about the predicted (omega_p / omega_f)^2, within 5x."""
+    from peri_cg.dynamics import kernels as kr
+    from peri_cg.dynamics.cutoff import load_frequency
+
+    out, report = bar_run
+    cases = {c["level"]: c for c in report["dynamics"]["cases"]}
+    assert sorted(cases) == [1, 2]
+    pulse = lambda t: np.exp(-0.5 * ((t - 4.0e-5) / 5.0e-6) ** 2)  # noqa: E731  (the scene's load function)
+    times = np.arange(report["dynamics"]["steps"] + 1) * report["dynamics"]["dt"]
+    assert cases[1]["load_frequency"] == pytest.approx(load_frequency(pulse, times), rel=1e-2)
+    assert cases[2]["cutoff"] < cases[1]["cutoff"]  # a coarser level floats more and resolves less
+    for m, case in cases.items():
+        assert case["below"] == (case["load_frequency"] < case["cutoff"])
+        assert any(note == f"dynamics, level {m}: {case['sentence']}" for note in report["notes"])
+    guyan = {r["level"]: r["error_long"] for r in report["dynamics"]["rows"] if r["method"] == "guyan"}
+    for m, error in guyan.items():
+        assert cases[m]["below"] and "but near it" in cases[m]["sentence"], cases[m]
+        assert cases[m]["static_error"] / 5 <= error <= 5 * cases[m]["static_error"], (cases[m], error)
+
+
 def small_bar(**dynamics) -> dict:
     data = {"scene": {"name": "small_bar", "dimension": 1},
             "body": {"kind": "grid", "extent": [1.0], "spacing": 0.02},

@@ -27,6 +27,7 @@ from peri_cg.dynamics import spectra
 from peri_cg.linalg.blocks import dense
 
 DENSE = 600        # floating DOFs up to which the lowest fixed-interface mode is a dense eigh
+WELL_BELOW = 0.2   # omega_p / omega_f up to which static condensation errs about 4e-2 or less
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,17 +49,29 @@ class Case:
         """omega_p / omega_f (< 1: below)."""
         return self.load_frequency / self.cutoff
 
+    @property
+    def static_error(self) -> float:
+        """(omega_p / omega_f)^2: about the relative error of static condensation (Guyan) for this
+        load, the floating block's quasi-static response missing its inertia (measured on the seed's
+        bar and the plate pair: within 3x of Guyan's long-window error)."""
+        return self.ratio**2
+
     def sentence(self) -> str:
         spectrum = f"the load's spectrum ({100 * self.fraction:g} % below {rate(self.load_frequency)} rad/s)"
+        if self.ratio <= WELL_BELOW:
+            return (f"{spectrum} lies well below level {self.level}'s cut-off {rate(self.cutoff)} rad/s: coarse "
+                    f"models can be accurate (static condensation about {self.static_error:.0e})")
         if self.below:
-            return (f"{spectrum} lies below level {self.level}'s cut-off {rate(self.cutoff)} rad/s: "
-                    f"coarse models can be accurate")
+            return (f"{spectrum} lies below level {self.level}'s cut-off {rate(self.cutoff)} rad/s but near it "
+                    f"(ratio {self.ratio:.2f}): static condensation errs about {self.static_error:.0e}; accuracy "
+                    f"needs the floating block's modes (craig_bampton, block_krylov) or a finer level")
         return (f"{spectrum} excites frequencies above level {self.level}'s cut-off {rate(self.cutoff)} rad/s: "
                 f"no coarse model of this level can be both cheap and accurate")
 
     def as_dict(self) -> dict:
         return dict(level=self.level, load_frequency=self.load_frequency, cutoff=self.cutoff,
-                    fraction=self.fraction, below=self.below, sentence=self.sentence())
+                    fraction=self.fraction, below=self.below, static_error=self.static_error,
+                    sentence=self.sentence())
 
 
 def rate(x: float) -> str:

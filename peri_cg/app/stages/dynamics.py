@@ -197,7 +197,7 @@ def zero_response(context: Context, free: np.ndarray, times: np.ndarray) -> str:
 
 
 def run_dynamics(context: Context) -> None:
-    from peri_cg.dynamics import integrators
+    from peri_cg.dynamics import cutoff, integrators
     from peri_cg.dynamics import kernels as kr
     from peri_cg.dynamics.integrators import History
     from peri_cg.dynamics.study import Runner
@@ -220,8 +220,12 @@ def run_dynamics(context: Context) -> None:
                      f"load")
     series = [("level 0", 0, np.arange(system.n), runner.last)]
     spectra: dict = {}
+    cases = []  # which case each level is in: the load's spectrum against the level's cut-off (issue 22)
     for m in sorted({m for spec in settings["models"] for m in spec["levels"]}):
         s = kr.level_split(hierarchy, m, system, free)
+        if integrator.order == 2 and np.any(reference.observed):
+            cases.append(cutoff.classify(load.function, reference.times, s, m))
+            context.notes.append(f"dynamics, level {m}: {cases[-1].sentence()}")
         level_runner = Runner(integrator, load, steps, short, level=m, seconds_per_time0=rows[0].seconds_per_time,
                               work_per_time0=runner.work_per_time0,
                               reference=History(reference.times, reference.observed[:, s.coarse]), **pace)
@@ -242,7 +246,8 @@ def run_dynamics(context: Context) -> None:
                         "step": pace["step"], "dt_fraction": pace["fraction"], "shared_setup_seconds": shared,
                         "short_window_steps": short, "limit": limit, "limit_rule": rule,
                         "stable_at_any_step": settings["integrator"] not in EXPLICIT,
-                        "free_dofs": int(system.n), "rows": [r.as_dict() for r in rows]}
+                        "free_dofs": int(system.n), "rows": [r.as_dict() for r in rows],
+                        "cases": [case.as_dict() for case in cases]}
     write_outputs(context, series, free, history_nodes(context.scene, context.model))
 
 
