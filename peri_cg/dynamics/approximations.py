@@ -110,8 +110,10 @@ def guyan(s: kr.Split, parameter="-", mass: str = "consistent", **_) -> Coarse:
     if mass == "lumped":
         M = condensed_mass(s, "lumped")
         system = LinearSystem(M, s.static, label=f"{s.label} guyan (lumped mass)")
+        # what a step holds, as for the consistent one (ModalModel.memory_bytes): K^m and the mass; T is
+        # the level's split's (shared by its models), used once to project the load's pattern
         return Coarse("guyan lumped", parameter, system, lambda x: x[s.coarse] + s.T.T @ x[s.floating], 0,
-                      kr.nbytes(s.static) + M.nbytes + s.T.nbytes)
+                      kr.nbytes(s.static) + M.nbytes)
     condensed_mass(s, mass)      # names an unknown kind
     n_f = len(s.floating)
     return from_modal(kr.ModalModel(s, np.zeros((n_f, 0)), np.zeros(0), name="guyan"), parameter)
