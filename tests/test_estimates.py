@@ -157,6 +157,22 @@ def test_the_cache_file_estimate_counts_only_the_levels_the_run_builds(tmp_path)
     assert cache_seconds([0]) < cache_seconds([0, 2]) < cache_seconds([0, 1, 2])
 
 
+def test_the_damage_stage_is_estimated_from_its_increments():
+    """[damage]: one reassembly and level-0 factorization per expected solve (4 per increment with
+    rule 'all', 12 with 'largest'); measured on the shipped scenes: notched_plate_crack 10 s
+    estimated against 10.2 s, composite_bar_crack_growth 34 s against 21-51 s (by load)."""
+    rows = {r["stage"]: r for r in estimated(str(REPO / "data" / "scenes" / "notched_plate_crack.toml"))}
+    damage, assemble = rows["damage"], rows["assemble"]
+    assert damage["field"] == "damage.increments" and damage["bytes"] > assemble["bytes"]
+    loaded = scenes.load(str(REPO / "data" / "scenes" / "notched_plate_crack.toml"))
+    settings = pipeline.Runner(loaded, tempfile.mkdtemp()).plan.damage
+    level0 = {"flops": 1e11, "bytes": 1e6}  # 10 s a solve: the fixed costs (figures) negligible
+    one = resources.damage_estimate(dict(settings, increments=10), assemble, level0, 1800)
+    two = resources.damage_estimate(dict(settings, increments=20), assemble, level0, 1800)
+    largest = resources.damage_estimate(dict(settings, increments=10, rule="largest"), assemble, level0, 1800)
+    assert 1.9 < two["seconds"] / one["seconds"] <= 2.0 < largest["seconds"] / one["seconds"]
+
+
 def test_check_prints_a_row_for_every_stage_it_runs(tmp_path, capsys):
     from peri_cg.app import cli
 

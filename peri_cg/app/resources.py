@@ -102,12 +102,31 @@ def estimates(plan, model, sizes: list[int], method, n_bonds: int | None = None,
         row["seconds"] = row.pop("flops") / FLOPS_PER_SECOND
     if plan.dynamics is not None:
         rows.append(dynamics_estimate(plan, model, sizes, nonzeros0, K0))
+    if plan.damage is not None:
+        rows.append(damage_estimate(plan.damage, rows[1], solve_cost(method, n0, nonzeros0, n0, dim, 0), n_nodes))
     if plan.stability:
         rows.append(stability_estimate(method, n0, nonzeros0, [s * dof for s in sizes], dim))
     if plan.error_vs_runtime:
         rows.append(error_vs_runtime_estimate(n0, nonzeros0, [s * dof for s in sizes], dim))
     rows += output_estimates(plan, model, sizes)
     return rows
+
+
+# Level-0 solves per increment the scene gives: rule "all" breaks every bond above s0 at once (3 and
+# 5.4 measured on the shipped composite_bar_crack_growth and notched_plate_crack, which separate
+# before their last increment), "largest" one bond per solve.
+DAMAGE_SOLVES = {"all": 4.0, "largest": 12.0}
+
+
+def damage_estimate(settings: dict, assemble: dict, level0: dict, n_nodes: int) -> dict:
+    """The quasi-static crack at level 0 (app/stages/damage.py): per solve K^0 reassembled and
+    factored again (the assemble stage and a level-0 solve), per frame the damage field written."""
+    solves = settings["increments"] * DAMAGE_SOLVES.get(settings.get("rule", "all"), 4.0)
+    per_solve = assemble["seconds"] + level0["flops"] / FLOPS_PER_SECOND
+    frames = settings["increments"] * (8.0 * n_nodes * 4 + 1e3)
+    return {"stage": "damage", "bytes": assemble["bytes"] + level0["bytes"] + frames,
+            "seconds": solves * per_solve + settings["increments"] * VTU_SECONDS + 3 * FIGURE_SECONDS,
+            "field": "damage.increments"}
 
 
 def capped(e: dict, n0: float, nonzeros0: float, n_m: float) -> dict:
