@@ -274,6 +274,9 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
     for m in sorted({m for spec in settings["models"] for m in spec["levels"]}):
         n_c = sizes[m] * dof
         n_f = max(n0 - n_c, 0)
+        # the level's static modes T = -K_ff^-1 K_fc (kernels.split: SuperLU, one sparse solve of fill
+        # about 8 per coarse DOF; 89 s measured for the 40k-DOF plate pair's level 3, 646 columns)
+        seconds += n_c * 4.0 * 8.0 * nonzeros0 / SPARSE_RATE
         if any(spec["approximation"] in FLOATING_AUX for spec in settings["models"] if m in spec["levels"]):
             seconds += 10.0 * n_f**3 / DENSE_RATE  # the floating block's modes, once per level
         for spec in (spec for spec in settings["models"] if m in spec["levels"]):
