@@ -121,3 +121,28 @@ def test_a_refined_solution_is_level_0s_and_bad_options_are_refused(comm):
     assert np.allclose(mine.forces["right"], ref.forces["right"], rtol=1e-11)
     with pytest.raises(InputError, match="fraction"):
         CoarseExact(BondSet(body, bonds, laws), problem, S0, comm, fraction=0.0)
+
+
+def test_mechanisms_of_the_damaged_body_are_pinned_from_the_small_system(comm):
+    """A 2 x 1 plate, 30 nodes across (benchmarks/damage_cost.py): its crack leaves linkages that
+    Level0 pins from Lanczos on K_ff; the low-rank solvers find them from the small system's null
+    vectors and break the same bonds in the same order."""
+    from peri_cg.solvers.problem import Displacement, Problem
+
+    h = 1.0 / 30
+    body = grid([2.0, 1.0], h, thickness=0.01)
+    bonds = cut(body, find_bonds(body, 3.015 * h), [SegmentCrack([1.0, -1.0], [1.0, 0.3])])
+    x = body.points[:, 0]
+    problem = Problem([Displacement("left", np.flatnonzero(x < 2.5 * h), [0.0, 0.0]),
+                       Displacement("right", np.flatnonzero(x > 2.0 - 2.5 * h), [2e-3, 0.0])], body.volumes, 2,
+                      body.points)
+    laws = {0: BondBased(youngs_modulus=1e9)}
+    runs = {}
+    for kind in ("level0", "coarse"):
+        bset = BondSet(body, bonds, laws)
+        solver = None if kind == "level0" else CoarseExact(bset, problem, S0, comm, levels=3, radius=0.0, fraction=0.9)
+        runs[kind] = (qs.run(bset, problem, S0, qs.Settings(increments=10, max_iterations=1000), comm, solver=solver),
+                      solver)
+    agree(runs["level0"][0], runs["coarse"][0])
+    solver = runs["coarse"][1]
+    assert solver.counts.get("null_vectors", 0) > 0 and solver.mechanism_pins > 0 and solver.counts["dense"] > 0

@@ -42,6 +42,7 @@ from peri_cg.damage.bondset import BondChange, BondSet
 from peri_cg.errors import InputError, SingularSystem
 
 PIVOT = 1e-11   # a pivot of the small system this far below its largest: a mechanism
+NULL_SV = 1e-9  # its singular values this far below the largest: the mechanism's null vectors
 CHUNK = 256     # columns per block solve (memory: n x CHUNK doubles)
 
 
@@ -64,6 +65,7 @@ class LowRank(qs.Level0):
         self.Hp = sp.csr_matrix((0, len(self.p)))
         self.L = np.zeros((0, 0))              # Cholesky factor of the capacitance C
         self.spd = True
+        self._system = None                    # the last dense small system (for `mechanisms`)
         self.counts = {"changes": 0, "solves": 0, "columns": 0, "block_solves": 0, "largest_system": 0,
                        "bordered": 0, "dense": 0}
         self.times = {"setup": 0.0, "columns": 0.0, "small": 0.0, "refine": 0.0}
@@ -130,6 +132,32 @@ class LowRank(qs.Level0):
         self.Hd = sp.vstack([self.Hd, Hn_full]).tocsr()
         self.Hp = sp.vstack([self.Hp, Hp]).tocsr()
 
+    def mechanisms(self, problem) -> np.ndarray:
+        """Pins for the null space of the damaged K_ff from the small system's: a null vector (x, lambda)
+        gives z = K_0^-1 w(x, lambda) with K z zero off the pins (z_D = x); the DOFs are chosen by a
+        pivoted QR of those z as `Level0.mechanisms` does (any such choice gives the same stretches).
+        Level0's own search (Lanczos on K_ff) when the small system shows none."""
+        if self._system is None:
+            return super().mechanisms(problem)
+        A, dd, iP = self._system
+        self._system = None
+        _, values, Vt = np.linalg.svd(A)
+        null = Vt[values <= NULL_SV * values[0]]
+        if not len(null):
+            return super().mechanisms(problem)
+        k = len(self.D)
+        Z = []
+        for v in null:
+            w = -(dd @ v[:k])
+            np.add.at(w, iP, self.scale * v[k:])
+            Z.append(self.full(np.zeros(self.n), np.zeros(len(self.p)), w))
+        fixed, _ = problem.constraints(self.level())
+        free = np.setdiff1d(np.arange(self.n), fixed)
+        Z = np.array(Z)[:, free]
+        _, _, pivots = scipy.linalg.qr(Z, pivoting=True, mode="economic")
+        self.counts["null_vectors"] = self.counts.get("null_vectors", 0) + len(null)
+        return np.sort(free[pivots[:len(null)]])
+
     def bond_dofs(self, pairs: np.ndarray) -> np.ndarray:
         nodes = np.unique(np.asarray(pairs).ravel())
         return (self.bondset.dof * nodes[:, None] + np.arange(self.bondset.dof)).ravel()
@@ -188,6 +216,7 @@ class LowRank(qs.Level0):
             A[:k, k:] = -self.scale * self.Q[:, iP]
             A[k + np.arange(len(P)), iP] = 1.0
             rhs = np.concatenate([y - self.Q @ dp, vP])
+            self._system = (A, dd, iP)
             lu, piv = scipy.linalg.lu_factor(A, check_finite=False)
             pivots = np.abs(np.diag(lu))
             if pivots.min() <= PIVOT * pivots.max():
