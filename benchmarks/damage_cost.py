@@ -88,6 +88,9 @@ def main():
     parser.add_argument("--skip-level0", action="store_true", help="leave out the refactorizing run (large plates)")
     parser.add_argument("--band", type=float, default=0.0,
                         help="also run the coarse solver with the band |x - 1| < BAND kept from the start (prior knowledge)")
+    parser.add_argument("--level0-sample", action="store_true",
+                        help="with --skip-level0: time one level-0 change (reassembly + factored solve) on the plate, "
+                             "whose product with the solves of the run is a lower bound of the refactorizing run")
     parser.add_argument("--json")
     args = parser.parse_args()
     comm = PETSc.COMM_SELF
@@ -106,6 +109,20 @@ def main():
                 row["load_difference"] = float(np.abs(a - b).max() / np.abs(a).max()) if len(a) == len(b) else None
             rows.append(row)
             print(json.dumps(row), flush=True)
+        if args.skip_level0 and args.level0_sample:
+            body, bonds, laws, problem = plate(ny)
+            bset = BondSet(body, bonds, laws)
+            solver = qs.Level0(bset, comm)
+            t0 = time.perf_counter()
+            solver.update(None)
+            solver.solve(problem, bset.pieces())
+            one_change = time.perf_counter() - t0
+            solves = rows[-1]["solves"]
+            rows.append({"kind": "level0 (lower bound)", "ny": ny, "dofs": 2 * body.n_nodes, "bonds": bset.n_bonds,
+                         "seconds": solves * one_change, "setup": 0.0, "solves": solves, "broken": rows[-1]["broken"],
+                         "factorizations": solves, "counts": {}, "same_crack": "-", "load_difference": float("nan"),
+                         "one_change": one_change})
+            print(json.dumps(rows[-1]), flush=True)
         base = {r["kind"]: r["seconds"] for r in rows if r["ny"] == ny}
         print(f"ny {ny}: " + ", ".join(f"{k} {s:.1f} s" for k, s in base.items()), flush=True)
     print("\n| DOFs | bonds | run | seconds | set-up | solves | bonds broken | factorizations | K^-1 columns | "
