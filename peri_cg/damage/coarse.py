@@ -8,12 +8,12 @@ dense Cholesky once (on c minus the prescribed DOFs p), and K_ff's MUMPS factori
 (`ExactTransfer.factor`). Neither is ever refactored.
 
 The kept region of level 0 is c plus the grown DOFs G (floating DOFs moved in later). Growing by G
-costs |G| solves with X (the rows of S at G: R_G = K_cf X E_G and X_GG); that is the update of the
-coarse level: the Schur complement on c + G is
+costs |G| solves with X (R_G = K_cf X E_G, minus the rows of S at G, and X_GG); that is the update
+of the coarse level: the Schur complement of the intact K^0 on c + G is, with W = X_GG,
 
-    [[K^m + R^T X_GG'^-1 R, ...]]   (never formed: its inverse blocks are what the solve needs)
+    [[K^m + R_G W^-1 R_G^T, R_G W^-1], [W^-1 R_G^T, W^-1]]
 
-and then (K_0^-1)_{.,d} for d in c + G is coarse work alone (a Cholesky solve with K^m and the
+(never formed: the solve needs only its inverse's blocks), and then (K_0^-1)_{.,d} for d in c + G is coarse work alone (a Cholesky solve with K^m and the
 stored R_G, X_GG). A bond breaking between kept DOFs is then the same rank-one change on the
 coarse level, applied as a Woodbury update (`lowrank.LowRank`: the small system on the damaged
 DOFs D); a bond with a floating end first grows the kept region by its end (and every floating
