@@ -12,7 +12,7 @@ import json
 import re
 
 import pytest
-from test_bad_inputs import fresh_logging, run_cli, write_scene  # noqa: F401  (fresh_logging: autouse)
+from test_bad_inputs import fresh_logging, run_cli, then, write_scene  # noqa: F401  (fresh_logging: autouse)
 
 pytestmark = pytest.mark.petsc
 
@@ -59,14 +59,6 @@ def tabulated(times, values):
     return load(function="tabulated", times=times, values=values, centre=None, width=None)
 
 
-def both(*changes):
-    def apply(scene):
-        for change in changes:
-            scene = change(scene)
-        return scene
-    return apply
-
-
 def heat(integrator, **dynamics):
     """The bar as nonlocal diffusion, a ramped heat rate on the right end."""
     def apply(scene):
@@ -90,7 +82,7 @@ REFUSED = [
     (model(approximation="damped_bath", parameter=0.0), parameter(["positive"])),
     (model(approximation="damped_bath", parameter=-1.0), parameter(["positive"])),
     (model(approximation="damped_bath", parameter=1e-300), parameter(["shorter than the step", "parameter >="])),
-    (both(dyn(dt=0.01, dt_fraction=None), model(approximation="damped_bath", parameter=0.005)),
+    (then(dyn(dt=0.01, dt_fraction=None), model(approximation="damped_bath", parameter=0.005)),
      parameter(["shorter than the step dt = 0.01"])),
     (model(approximation="window", parameter=0.0), parameter(["positive"])),
     (model(approximation="window", parameter=-2e-5), parameter(["positive"])),
@@ -127,16 +119,16 @@ REFUSED = [
     (model(approximation="exponential_sum", parameter=0), parameter(["integer >= 1", "poles"])),
     (model(approximation="exponential_sum", parameter=-2), parameter(["integer >= 1"])),
     (model(approximation="exponential_sum", parameter=2.5), parameter(["integer >= 1"])),
-    (both(dyn(steps=4000), model(approximation="exponential_sum", parameter=500)), parameter(["floating DOFs"])),
+    (then(dyn(steps=4000), model(approximation="exponential_sum", parameter=500)), parameter(["floating DOFs"])),
     (model(approximation="exponential_sum", parameter=11), parameter(["quarter", "parameter <= 10"])),
-    (both(dyn(steps=None, end_time=0.2), model(approximation="exponential_sum", parameter=9)),
+    (then(dyn(steps=None, end_time=0.2), model(approximation="exponential_sum", parameter=9)),
      parameter(["quarter"])),
     # the sharp cut's knob is a number of lags, no more than the run's steps
     (model(approximation="sharp_cut", parameter=1.7e7), parameter(["integer >= 1", "lags"])),
     (model(approximation="sharp_cut", parameter=17_000_000), parameter(["lags is more than the run's 40 steps"])),
     (model(approximation="sharp_cut", parameter=0), parameter(["integer >= 1"])),
     (model(approximation="sharp_cut", parameter=41), parameter(["parameter <= 40"])),
-    (both(dyn(steps=None, end_time=0.2), model(approximation="sharp_cut", parameter=50)),
+    (then(dyn(steps=None, end_time=0.2), model(approximation="sharp_cut", parameter=50)),
      parameter(["lags is more than the run's"])),
     # knobs of models without one, options of another model
     (model(approximation="guyan", parameter=3), parameter(["no knob"])),
@@ -152,15 +144,15 @@ REFUSED = [
     (heat("backward_euler", dt_fraction=1e7), ["dynamics.dt_fraction", "1e+06"]),
     (heat("crank_nicolson", dt=1e9, dt_fraction=None), ["dynamics.dt", "stable at any step"]),
     # memory kernels are central differences'; the theta schemes have no bath
-    (both(dyn(integrator="newmark"), model(approximation="window", parameter=0.5)),
+    (then(dyn(integrator="newmark"), model(approximation="window", parameter=0.5)),
      ["dynamics.model[0].approximation", "central differences", "integrator = 'central_difference'"]),
-    (both(dyn(integrator="newmark"), model(approximation="exponential_sum", parameter=2)),
+    (then(dyn(integrator="newmark"), model(approximation="exponential_sum", parameter=2)),
      ["dynamics.model[0].approximation", "central differences"]),
-    (both(dyn(integrator="newmark"), model(approximation="sharp_cut", parameter=3)),
+    (then(dyn(integrator="newmark"), model(approximation="sharp_cut", parameter=3)),
      ["dynamics.model[0].approximation", "'newmark'"]),
-    (both(heat("crank_nicolson"), model(approximation="damped_bath", parameter=1.0)),
+    (then(heat("crank_nicolson"), model(approximation="damped_bath", parameter=1.0)),
      ["dynamics.model[0].approximation", "first-order"]),
-    (both(heat("backward_euler"), model(approximation="window", parameter=1.0)),
+    (then(heat("backward_euler"), model(approximation="window", parameter=1.0)),
      ["dynamics.model[0].approximation", "'backward_euler'"]),
 ]
 
@@ -188,7 +180,7 @@ def test_refused(tmp_path, capsys, change, words, command):
 
 RUN_REFUSED = [
     (model(approximation="sharp_cut", parameter=6), ["dynamics.model[0]", "parameter 6", "not passive"]),
-    (both(dyn(passivity_steps=0, steps=200), model(approximation="sharp_cut", parameter=6)),
+    (then(dyn(passivity_steps=0, steps=200), model(approximation="sharp_cut", parameter=6)),
      ["dynamics.model[0]", "stored energy peaked at", "x level 0's"]),
 ]
 
@@ -264,7 +256,7 @@ RESULTS = [
     (dyn(load=None, prescribed=[dict(PULSE, amplitude=0.0)]), zero("dynamics.prescribed[0].amplitude is 0")),
     (lambda s: s, exact_to_round_off),
     (dyn(integrator="newmark", dt_fraction=5.0), stable_at_any_step),
-    (both(dyn(integrator="newmark", dt_fraction=5.0),
+    (then(dyn(integrator="newmark", dt_fraction=5.0),
           dyn(model=[{"approximation": "exact"}, {"approximation": "craig_bampton", "parameter": 3},
                      {"approximation": "damped_bath", "parameter": 2.0}])), stable_at_any_step),
     (heat("backward_euler", dt_fraction=5.0), heat_runs),

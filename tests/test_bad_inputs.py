@@ -90,6 +90,15 @@ def mutate(path: str, value):
     return apply
 
 
+def then(*changes):
+    """The mutations applied one after another (a case that needs several)."""
+    def apply(scene):
+        for change in changes:
+            scene = change(scene)
+        return scene
+    return apply
+
+
 def force(value, kind="force"):
     return lambda s: s["boundary"].__setitem__(1, {"region": "right", kind: value}) or s
 

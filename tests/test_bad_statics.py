@@ -9,24 +9,18 @@ are tiny (the base plate: 20 x 5 nodes; slivers: 20 x 2).
 from __future__ import annotations
 
 import copy
-import functools
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from test_bad_inputs import BASE, fresh_logging, mutate, run_cli, write_scene  # noqa: F401  (autouse fixture)
+from test_bad_inputs import BASE, fresh_logging, mutate, run_cli, then, write_scene  # noqa: F401  (autouse fixture)
 
 pytestmark = pytest.mark.petsc
 
 
 # --- scene builders ------------------------------------------------------------------------------
-
-def chain(*changes):
-    """The mutations applied in turn."""
-    return lambda scene: functools.reduce(lambda s, change: change(s), changes, scene)
-
 
 def method(name, levels=2, **options):
     return lambda s: s.update(coarsening={"levels": levels, "method": name, **options}) or s
@@ -263,84 +257,84 @@ CATALOGUE = [
     (outputs(tolerance=1e-3), 0, 0, [], exact_levels(1e-3)),
     (outputs(tolerance=1), 0, 0, [], no_warnings),
     # error_vs_runtime needs coarse levels (was: a max() traceback)
-    (chain(mutate("coarsening", {"levels": 0}), outputs(solve_levels=[0], invariance=False, error_vs_runtime=True)),
+    (then(mutate("coarsening", {"levels": 0}), outputs(solve_levels=[0], invariance=False, error_vs_runtime=True)),
      2, 2, ["outputs.error_vs_runtime", "coarsening.levels = 0", "levels = 1 or more"], None),
-    (chain(mutate("coarsening", None), outputs(solve_levels=[0], invariance=False, error_vs_runtime=True)),
+    (then(mutate("coarsening", None), outputs(solve_levels=[0], invariance=False, error_vs_runtime=True)),
      2, 2, ["outputs.error_vs_runtime", "coarsening.levels = 1 or more"], None),
-    (chain(mutate("coarsening", {"levels": 0}), outputs(solve_levels=[0], invariance=True, error_vs_runtime=False)),
+    (then(mutate("coarsening", {"levels": 0}), outputs(solve_levels=[0], invariance=True, error_vs_runtime=False)),
      0, 0, [], nodes_of(100)),
-    (chain(plain, mutate("coarsening", {"levels": 1}), outputs(solve_levels=[0, 1], error_vs_runtime=True,
+    (then(plain, mutate("coarsening", {"levels": 1}), outputs(solve_levels=[0, 1], error_vs_runtime=True,
                                                               vtu=False, hierarchy_file=False)),
      0, 0, [], "sweep"),
     # a two-row sliver (was: "fine nodes cannot be interpolated linearly", a traceback)
     (sliver(), 0, 0, [], both(exact_levels(), nodes_of(40, 23))),
-    (chain(sliver(), method("localized", levels=1)), 0, 0, [], both(within_estimate, nodes_of(40, 23))),
-    (chain(sliver(), method("localized", levels=1, radius=1)), 0, 0, [], within_estimate),
-    (chain(sliver(), method("probing", levels=1)), 0, 0, [], within_estimate),
-    (chain(sliver(), method("implicit", levels=1, tolerance=1e-12), outputs(tolerance=1e-14)), 0, 0, [],
+    (then(sliver(), method("localized", levels=1)), 0, 0, [], both(within_estimate, nodes_of(40, 23))),
+    (then(sliver(), method("localized", levels=1, radius=1)), 0, 0, [], within_estimate),
+    (then(sliver(), method("probing", levels=1)), 0, 0, [], within_estimate),
+    (then(sliver(), method("implicit", levels=1, tolerance=1e-12), outputs(tolerance=1e-14)), 0, 0, [],
      approximation_named("implicit")),
-    (chain(sliver(), method("implicit", levels=1)), 0, 0, ["approximation of the implicit method, not round-off",
+    (then(sliver(), method("implicit", levels=1)), 0, 0, ["approximation of the implicit method, not round-off",
                                                           "coarsening.tolerance"], approximation_named("implicit")),
-    (chain(sliver(), method("localized", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
+    (then(sliver(), method("localized", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
      both(within_estimate, nodes_of(40, 23, 15))),
-    (chain(sliver(), method("exact", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [], exact_levels()),
-    (chain(sliver(both_rows=True), method("localized", levels=1)), 0, 0, [], within_estimate),
-    (chain(sliver(rows=3), method("localized", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
+    (then(sliver(), method("exact", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [], exact_levels()),
+    (then(sliver(both_rows=True), method("localized", levels=1)), 0, 0, [], within_estimate),
+    (then(sliver(rows=3), method("localized", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
      within_estimate),
-    (chain(sliver(rows=3), method("exact", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [], exact_levels()),
+    (then(sliver(rows=3), method("exact", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [], exact_levels()),
     (bar_3d, 0, 0, [], both(exact_levels(), nodes_of(80, 29))),
-    (chain(bar_3d, method("localized", levels=1)), 0, 0, [], within_estimate),
+    (then(bar_3d, method("localized", levels=1)), 0, 0, [], within_estimate),
     # a solid one node thick: no stiffness across it on any level; refused by check and run alike
-    (chain(sliver(rows=1), method("localized", levels=1)), 2, 2, ["body", "20 nodes lie on a line", "one node thick",
+    (then(sliver(rows=1), method("localized", levels=1)), 2, 2, ["body", "20 nodes lie on a line", "one node thick",
                                                                  "two or more nodes across"], None),
-    (chain(sliver(rows=1), method("implicit", levels=1)), 2, 2, ["body", "one node thick"], None),
-    (chain(sliver(rows=1), method("exact", levels=1)), 2, 2, ["body", "one node thick", "make the scene 1D"], None),
-    (chain(sliver(rows=1), mutate("coarsening", {"levels": 0}), outputs(solve_levels=[0])), 2, 2,
+    (then(sliver(rows=1), method("implicit", levels=1)), 2, 2, ["body", "one node thick"], None),
+    (then(sliver(rows=1), method("exact", levels=1)), 2, 2, ["body", "one node thick", "make the scene 1D"], None),
+    (then(sliver(rows=1), mutate("coarsening", {"levels": 0}), outputs(solve_levels=[0])), 2, 2,
      ["body", "one node thick"], None),
-    (chain(bar_3d, mutate("body.extent", [1.0, 0.1, 0.05])), 2, 2, ["body", "lie on a plane"], None),
+    (then(bar_3d, mutate("body.extent", [1.0, 0.1, 0.05])), 2, 2, ["body", "lie on a plane"], None),
     # ... while a scalar field on a line of nodes is well posed: interpolated along its own line
-    (chain(sliver(rows=1), heat, method("localized", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
+    (then(sliver(rows=1), heat, method("localized", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
      within_estimate),
-    (chain(sliver(rows=1), heat, method("exact", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
+    (then(sliver(rows=1), heat, method("exact", levels=2), outputs(solve_levels=[0, 1, 2])), 0, 0, [],
      exact_levels()),
     # a level that keeps nearly every node (was: MUMPS INFOG(1) = -8 on the 2-DOF K_ff)
     (nearly_all, 0, 0, [], both(exact_levels(), nodes_of(100, 99))),
-    (chain(nearly_all, method("exact", levels=1, schur_from="previous_level")), 0, 0, [], exact_levels()),
-    (chain(nearly_all, outputs(vtu=True, displacement_figure={"component": 0})), 0, 0, [], exact_levels()),
-    (chain(nearly_all, method("localized", levels=1)), 0, 0, [], within_estimate),
-    (chain(nearly_all, method("probing", levels=1)), 0, 0, [], within_estimate),
-    (chain(nearly_all, method("implicit", levels=1)), 0, 0, [], nodes_of(100, 99)),
-    (chain(nearly_all, mutate("region[1].box", [[0.95, 0.0], [1.0, 0.1]])), 0, 0, [],
+    (then(nearly_all, method("exact", levels=1, schur_from="previous_level")), 0, 0, [], exact_levels()),
+    (then(nearly_all, outputs(vtu=True, displacement_figure={"component": 0})), 0, 0, [], exact_levels()),
+    (then(nearly_all, method("localized", levels=1)), 0, 0, [], within_estimate),
+    (then(nearly_all, method("probing", levels=1)), 0, 0, [], within_estimate),
+    (then(nearly_all, method("implicit", levels=1)), 0, 0, [], nodes_of(100, 99)),
+    (then(nearly_all, mutate("region[1].box", [[0.95, 0.0], [1.0, 0.1]])), 0, 0, [],
      both(exact_levels(), nodes_of(100, 97))),
     # zero loads (was: exit 3, "non-finite ... rescale the units")
     (ZERO_PULL, 0, 0, ["zero load"], zero_solution),
     (mutate("boundary[1].displacement", [0.0, 0.0]), 0, 0, [], zero_solution),
-    (chain(plain, boundary({"region": "left", "displacement": [0.0, 0.0]},
+    (then(plain, boundary({"region": "left", "displacement": [0.0, 0.0]},
                            {"region": "right", "force": [0.0, 0.0]})), 0, 0, [], zero_solution),
-    (chain(plain, boundary({"region": "left", "displacement": [0.0, 0.0]},
+    (then(plain, boundary({"region": "left", "displacement": [0.0, 0.0]},
                            {"region": "right", "force_density": [0.0, 0.0]})), 0, 0, [], zero_solution),
-    (chain(ZERO_PULL, method("localized")), 0, 0, [], zero_solution),
-    (chain(ZERO_PULL, method("probing")), 0, 0, [], zero_solution),
-    (chain(ZERO_PULL, method("implicit")), 0, 0, [], zero_solution),
-    (chain(ZERO_PULL, method("localized", tolerance=1e-6)), 0, 0, [], zero_solution),
-    (chain(ZERO_PULL, method("probing", tolerance=1e-6)), 0, 0, [], zero_solution),
-    (chain(plain, boundary({"region": "left", "displacement": [0.0, 0.0]})), 0, 0, [], zero_solution),
+    (then(ZERO_PULL, method("localized")), 0, 0, [], zero_solution),
+    (then(ZERO_PULL, method("probing")), 0, 0, [], zero_solution),
+    (then(ZERO_PULL, method("implicit")), 0, 0, [], zero_solution),
+    (then(ZERO_PULL, method("localized", tolerance=1e-6)), 0, 0, [], zero_solution),
+    (then(ZERO_PULL, method("probing", tolerance=1e-6)), 0, 0, [], zero_solution),
+    (then(plain, boundary({"region": "left", "displacement": [0.0, 0.0]})), 0, 0, [], zero_solution),
     # a node clamped by its own region (was: "not held by any displacement condition"); a piece held
     # too little is refused by check as by run (the pieces of the bond graph)
     (isolated, 0, 0, [], rigid_reactions),
-    (chain(isolated, mutate("coarsening", {"levels": 2, "method": "exact", "floating": "refuse"})), 0, 0, [],
+    (then(isolated, mutate("coarsening", {"levels": 2, "method": "exact", "floating": "refuse"})), 0, 0, [],
      rigid_reactions),
-    (chain(isolated, mutate("coarsening", {"levels": 0}), outputs(solve_levels=[0])), 0, 0, [], nodes_of(56)),
-    (chain(isolated, method("localized")), 0, 0, [], within_estimate),
-    (chain(isolated, mutate("boundary[1].displacement", [0.0, "free"])), 2, 2,
+    (then(isolated, mutate("coarsening", {"levels": 0}), outputs(solve_levels=[0])), 0, 0, [], nodes_of(56)),
+    (then(isolated, method("localized")), 0, 0, [], within_estimate),
+    (then(isolated, mutate("boundary[1].displacement", [0.0, "free"])), 2, 2,
      ["boundary", "piece 2", "1 nodes: [28]", "only 1 of its nodes (1 DOFs)", "prescribe every component"], None),
-    (chain(isolated, lambda s: s["boundary"].pop(1) and s), 2, 2,
+    (then(isolated, lambda s: s["boundary"].pop(1) and s), 2, 2,
      ["boundary", "piece 2", "not held by any displacement condition"], None),
     (pin([0.0, 0.0]), 2, 2, ["boundary", "only 1 of its nodes (2 DOFs)", "the rotation", "two nodes or more"], None),
     (pin(["free", 0.0]), 2, 2, ["boundary", "only 1 of its nodes (1 DOFs)"], None),
-    (chain(boundary({"region": "all", "displacement": [0.0, 0.0]}), mutate("coarsening", {"levels": 0}),
+    (then(boundary({"region": "all", "displacement": [0.0, 0.0]}), mutate("coarsening", {"levels": 0}),
            outputs(solve_levels=[0])), 0, 0, [], zero_solution),
-    (chain(boundary({"region": "all", "displacement": [0.001, 0.0]}), mutate("coarsening", {"levels": 0}),
+    (then(boundary({"region": "all", "displacement": [0.001, 0.0]}), mutate("coarsening", {"levels": 0}),
            outputs(solve_levels=[0])), 0, 0, [], translated(0.001)),
     (boundary({"region": "all", "displacement": [0.0, 0.0]}), 2, 2, ["coarsening.levels", "at most 0"], None),
     # one region in two [[boundary]] entries: the fix is a second region (the forces are reported by region)
@@ -349,13 +343,13 @@ CATALOGUE = [
     (lambda s: s["region"].append({"name": "right_y", "box": [[0.85, 0.0], [1.0, 0.25]]})
      or s["boundary"].append({"region": "right_y", "force": [0.0, 10.0]}) or s, 0, 0, [], no_warnings),
     # no displacement condition at all (was: check said ok)
-    (chain(plain, boundary({"region": "right", "force": [1.0, 0.0]})), 2, 2,
+    (then(plain, boundary({"region": "right", "force": [1.0, 0.0]})), 2, 2,
      ["boundary", "no displacement condition", "rigid", "add a displacement condition"], None),
-    (chain(plain, boundary({"region": "right", "force": [1.0, 0.0]}, {"region": "left", "force_density": [0.0, 1.0]})),
+    (then(plain, boundary({"region": "right", "force": [1.0, 0.0]}, {"region": "left", "force_density": [0.0, 1.0]})),
      2, 2, ["boundary", "no displacement condition"], None),
-    (chain(plain, boundary({"region": "left", "displacement": ["free", "free"]},
+    (then(plain, boundary({"region": "left", "displacement": ["free", "free"]},
                            {"region": "right", "force": [1.0, 0.0]})), 2, 2, ["no displacement condition"], None),
-    (chain(plain, boundary(), mutate("outputs", {"solve_levels": []})), 0, 0, [], nothing_solved),
+    (then(plain, boundary(), mutate("outputs", {"solve_levels": []})), 0, 0, [], nothing_solved),
     # a stiffness contrast in series: its real cause, not "a zero-energy mechanism"
     (band(1e-3), 0, 2, ["material", "stiffness contrast of 1.5e+12", "condition number", "not a zero-energy mechanism",
                         "fix"], None),

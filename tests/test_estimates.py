@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from test_bad_inputs import BASE, mutate, run_cli, write_scene
+from test_bad_inputs import BASE, mutate, run_cli, then, write_scene
 
 from peri_cg.app import pipeline, resources
 from peri_cg.app import scene as scenes
@@ -187,14 +187,6 @@ def test_check_prints_a_row_for_every_stage_it_runs(tmp_path, capsys):
 
 def big_body(spacing: float):
     return lambda s: dict(s, body=dict(s["body"], spacing=spacing), crack=[])
-
-
-def then(*changes):
-    def apply(scene):
-        for change in changes:
-            scene = change(scene)
-        return scene
-    return apply
 
 
 def outputs(**values):

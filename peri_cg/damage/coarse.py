@@ -38,7 +38,7 @@ import scipy.linalg
 import scipy.spatial
 
 from peri_cg.damage.bondset import BondChange, BondSet
-from peri_cg.damage.lowrank import CHUNK, LowRank, unit_columns
+from peri_cg.damage.lowrank import LowRank, inverse_columns, unit_columns
 from peri_cg.errors import InputError
 
 
@@ -113,11 +113,9 @@ class CoarseExact(LowRank):
         self.gpos[new] = np.arange(old, len(self.G))
         R = np.empty((len(self.c), len(new)))
         XGn = np.empty((len(self.G), len(new)))
-        for s in range(0, len(new), CHUNK):
-            part = new[s:s + CHUNK]
-            Z = self.X.solve(unit_columns(len(self.f), self.fpos[part])).reshape(len(self.f), -1)
-            R[:, s:s + len(part)] = self.K_cf @ Z
-            XGn[:, s:s + len(part)] = Z[self.fpos[self.G]]
+        for s, Z in inverse_columns(self.X, len(self.f), self.fpos[new]):
+            R[:, s:s + Z.shape[1]] = self.K_cf @ Z
+            XGn[:, s:s + Z.shape[1]] = Z[self.fpos[self.G]]
             self.counts["block_solves"] += 1
         self.R = np.hstack([self.R, R])
         XGG = np.empty((len(self.G), len(self.G)))

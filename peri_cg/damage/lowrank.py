@@ -248,6 +248,13 @@ def unit_columns(n: int, rows: np.ndarray) -> np.ndarray:
     return E
 
 
+def inverse_columns(factor, n: int, rows: np.ndarray):
+    """The columns of A^-1 at `rows` (positions in A's n unknowns), CHUNK at a time through A's
+    factorization: yields (first column, Z of shape (n, chunk))."""
+    for s in range(0, len(rows), CHUNK):
+        yield s, factor.solve(unit_columns(n, rows[s:s + CHUNK])).reshape(n, -1)
+
+
 class Level0LowRank(LowRank):
     """Level 0 with low-rank updates: K_0^-1 by one MUMPS factorization of the intact free block
     (every column of Q a solve with it; two solves per damaged solve: y and the refined u)."""
@@ -267,10 +274,8 @@ class Level0LowRank(LowRank):
 
     def columns(self, new):
         out = np.empty((len(self.D), len(new)))
-        for s in range(0, len(new), CHUNK):
-            part = new[s:s + CHUNK]
-            Z = self.factor.solve(unit_columns(len(self.U), self.upos[part]))
-            out[:, s:s + len(part)] = Z.reshape(len(self.U), -1)[self.upos[self.D]]
+        for s, Z in inverse_columns(self.factor, len(self.U), self.upos[new]):
+            out[:, s:s + Z.shape[1]] = Z[self.upos[self.D]]
             self.counts["block_solves"] += 1
         return out
 

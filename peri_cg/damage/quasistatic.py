@@ -83,8 +83,6 @@ class Level0:
         return solve(self.level(labels), problem, self.comm)
 
     def solve(self, problem, labels):
-        from peri_cg.solvers.problem import Displacement
-
         for attempt in range(3):
             try:
                 return self._solve(problem, labels)
@@ -94,8 +92,7 @@ class Level0:
                     raise
                 self.mechanism_pins += len(dofs)
                 dof = self.bondset.dof
-                extra = [Displacement(f"_linkage_{attempt}_{a}", dofs[dofs % dof == a] // dof,
-                                      [0.0 if b == a else None for b in range(dof)])
+                extra = [pin(f"_linkage_{attempt}_{a}", dofs[dofs % dof == a] // dof, a, dof)
                          for a in range(dof) if np.any(dofs % dof == a)]
                 problem = dataclasses.replace(problem, conditions=list(problem.conditions) + extra)
 
@@ -233,6 +230,13 @@ def held_pieces(problem, labels: np.ndarray, points: np.ndarray):
                                                    "support: the body has separated")
 
 
+def pin(name: str, nodes, component: int, dof: int):
+    """A zero displacement of one component at `nodes`, the others left free (a mechanism's pin)."""
+    from peri_cg.solvers.problem import Displacement
+
+    return Displacement(name, nodes, [0.0 if b == component else None for b in range(dof)])
+
+
 def with_fragments(problem, fragments, loose=()):
     """The problem with the fragments held at zero, and each node-local mechanism's components
     (BondSet.loose_directions) too where no condition already touches the node."""
@@ -244,7 +248,7 @@ def with_fragments(problem, fragments, loose=()):
     for nodes, a in loose:
         nodes = np.setdiff1d(nodes, touched)
         if len(nodes):
-            extra.append(Displacement(f"_mechanism_{a}", nodes, [0.0 if b == a else None for b in range(problem.dof)]))
+            extra.append(pin(f"_mechanism_{a}", nodes, a, problem.dof))
     return dataclasses.replace(problem, conditions=list(problem.conditions) + extra) if extra else problem
 
 
