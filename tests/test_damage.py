@@ -331,6 +331,15 @@ BAD = [
     (with_damage(rule="smallest"), "damage.rule: 'smallest' is not one of"),
     (with_damage(monitor="middle"), "damage.monitor: 'middle' is no [[boundary]] region"),
     (with_damage(unbreakable=["grip"]), "damage.unbreakable[0]: 'grip' is no [[region]]"),
+    (with_damage(solver="multigrid"), "damage.solver: 'multigrid' is not one of"),
+    (with_damage(level=2), "damage.level: is a key of the coarse solver; add solver = \"coarse\""),
+    (with_damage(solver="low_rank", fraction=0.5), "damage.fraction: is a key of the coarse solver"),
+    (with_damage(solver="coarse", level=0), "damage.level: must be an integer >= 1"),
+    (with_damage(solver="coarse", fraction=0.0), "damage.fraction: must lie in (0, 1]"),
+    (with_damage(solver="coarse", fraction=1.5), "damage.fraction: must lie in (0, 1]"),
+    (with_damage(solver="coarse", radius=-0.1), "damage.radius: must be a finite number >= 0"),
+    (with_damage(solver="coarse", keep=["notch"]), "damage.keep[0]: 'notch' is no [[region]]"),
+    (with_damage(solver="coarse", level=20), "damage.level: the body gives at most 5 coarsening levels"),
 ]
 
 
@@ -353,6 +362,35 @@ def test_bad_damage_input_is_one_line_the_same_for_check_and_run(tmp_path, scene
     same = [err.splitlines()[-1].split("scene.toml: ", 1)[1] for _, err in results]
     assert same[0] == same[1]
     assert not (tmp_path / "run" / "out" / "report.json").exists()
+
+
+@pytest.mark.parametrize("solver", ["low_rank", "coarse"])
+def test_the_scene_solvers_break_level_0s_bonds_in_level_0s_order(tmp_path, solver):
+    """damage.solver = "low_rank" and "coarse" (level 1, a kept region grown by the certificate) break
+    the same bonds in the same increment and iteration as "level0", with the same curve to 1e-10 of
+    its peak, factoring once where level 0 factors per solve; the report names the solver."""
+    import json
+
+    runs = {}
+    for name, scene in (("level0", SCENE), (solver, with_damage(solver=solver, **(
+            {"level": 1, "fraction": 0.9} if solver == "coarse" else {})))):
+        (tmp_path / name).mkdir()
+        code, err = run_scene(tmp_path / name, scene)
+        assert code == 0, err
+        out = tmp_path / name / "out"
+        runs[name] = (json.loads((out / "report.json").read_text())["damage"],
+                      json.loads((out / "damage_bonds.json").read_text()),
+                      json.loads((out / "damage_curve.json").read_text())["rows"], (out / "report.md").read_text())
+    (d0, bonds0, curve0, _), (d, bonds, curve, md) = runs["level0"], runs[solver]
+    assert d0["broken"] > 0 and d["solver"] == solver and d0["solver"] == "level0"
+    assert [(b["bond"], b["increment"], b["iteration"]) for b in bonds] == \
+           [(b["bond"], b["increment"], b["iteration"]) for b in bonds0]
+    loads0 = np.array([r["load"] for r in curve0])
+    assert np.abs(np.array([r["load"] for r in curve]) - loads0).max() <= 1e-10 * np.abs(loads0).max()
+    assert d["factorizations"] == 1 < d0["factorizations"]
+    if solver == "coarse":
+        assert d["counts"]["coarse_dofs"] < d["counts"]["level0_dofs"] and d["certificate"]["checks"] > 0
+        assert "Damage (quasi-static crack on a coarse-grained body" in md and "| solver (factorizations) | coarse (1) |" in md
 
 
 def test_the_iteration_cap_keeps_the_state_and_marks_the_run_incomplete(tmp_path):
@@ -446,3 +484,24 @@ def test_a_refused_solve_after_bonds_broke_keeps_the_state_and_marks_the_run_inc
     fresh = chain("all")[0]
     with pytest.raises(SingularSystem):  # before any bond breaks the error is the scene's own
         qs.run(fresh, problem, 2e-3, settings, comm, solver=Always(fresh, comm))
+
+
+def test_loose_directions_looked_at_again_after_breaks_equal_a_fresh_bond_sets():
+    """The cached node-local mechanisms (only nodes of bonds broken since the last call are looked at
+    again) equal those of a fresh BondSet with the same bonds broken, after every one of several
+    rounds of random breaks that leave nodes with bonds on one line and nodes with none."""
+    h = 0.1
+    body = grid([1.0, 0.6], h, thickness=0.1)
+    bonds = find_bonds(body, 1.5 * h)
+    cached = BondSet(body, bonds, BondBased(youngs_modulus=1e9))
+    rng = np.random.default_rng(3)
+    assert cached.loose_directions() == []
+    seen = 0
+    for _ in range(6):
+        cached.remove(rng.choice(np.flatnonzero(cached.intact), size=cached.n_bonds // 8, replace=False))
+        fresh = BondSet(body, bonds, BondBased(youngs_modulus=1e9))
+        fresh.remove(np.flatnonzero(~cached.intact))
+        got, want = cached.loose_directions(), fresh.loose_directions()
+        assert [(a, n.tolist()) for n, a in got] == [(a, n.tolist()) for n, a in want]
+        seen += sum(len(n) for n, _ in got)
+    assert seen > 0            # the rounds did leave mechanisms

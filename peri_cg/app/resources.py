@@ -122,7 +122,8 @@ DAMAGE_SOLVES = {"all": 4.0, "largest": 12.0}
 
 def damage_estimate(settings: dict, assemble: dict, level0: dict, n_nodes: int) -> dict:
     """The quasi-static crack at level 0 (app/stages/damage.py): per solve K^0 reassembled and
-    factored again (the assemble stage and a level-0 solve), per frame the damage field written."""
+    factored again (the assemble stage and a level-0 solve), per frame the damage field written;
+    an upper bound for solver "low_rank" and "coarse" (one factorization; 0.1-0.15 of it measured)."""
     solves = settings["increments"] * DAMAGE_SOLVES.get(settings.get("rule", "all"), 4.0)
     per_solve = assemble["seconds"] + level0["flops"] / FLOPS_PER_SECOND
     frames = settings["increments"] * (8.0 * n_nodes * 4 + 1e3)

@@ -96,11 +96,14 @@ SCHEMA: dict[str, Any] = {
                                           "start": (str, False, ("coarse", "load")),
                                           "kind": (str, False, ("gaussian", "triangular")),
                                           "mass": (str, False, ("consistent", "lumped"))})}, False),
-    # A quasi-static crack at level 0 (app/stages/damage.py read checks the values; docs/damage.md).
+    # A quasi-static crack, at level 0 or on a coarse-grained body (app/stages/damage.py read checks the values;
+    # docs/damage.md).
     "damage": ({"critical_stretch": (NUM, False, None), "energy_release_rate": (NUM, False, None),
                 "increments": (int, False, None), "rule": (str, False, ("all", "largest")),
                 "max_iterations": (int, False, None), "monitor": (str, False, None),
-                "unbreakable": (list, False, None)}, False),
+                "unbreakable": (list, False, None), "solver": (str, False, ("level0", "low_rank", "coarse")),
+                "level": (int, False, None), "fraction": (NUM, False, None), "radius": (NUM, False, None),
+                "keep": (list, False, None)}, False),
 }
 
 

@@ -75,6 +75,7 @@ class BondSet:
         self.unit = xi / self.length[:, None]
         self.intact = np.ones(bonds.n_bonds, dtype=bool)
         self.total_per_node = bonds.family_sizes(body.n_nodes)
+        self._loose = None      # (tolerance, intact then, {node: pinned components}): loose_directions' cache
 
     @property
     def n_bonds(self) -> int:
@@ -122,27 +123,49 @@ class BondSet:
         and no bond's stretch nor any reaction depends on it. Prescribing u = 0 in the components
         chosen by a pivoted QR of the null directions removes it exactly. Its block is
         B_i = sum_b beta_b n_b n_b^T over its intact bonds; a direction is null below
-        `tolerance` times the block's largest eigenvalue."""
-        import scipy.linalg
-
+        `tolerance` times the block's largest eigenvalue. Only the nodes of bonds broken since the
+        last call are looked at again (a quasi-static run asks after every solve)."""
         d, n = self.body.dim, self.body.n_nodes
         if self.dof != d:
             return []
-        pairs, unit, beta = self.bonds.pairs[self.intact], self.unit[self.intact], self.beta[self.intact]
-        block = np.zeros((n, d, d))
+        cache = self._loose
+        if cache is None or cache[0] != tolerance:
+            nodes, loose = np.arange(n), {}
+        else:
+            nodes, loose = np.unique(self.bonds.pairs[cache[1] != self.intact]), cache[2]
+        if len(nodes):
+            self._look_again(nodes, tolerance, loose)
+        self._loose = (tolerance, self.intact.copy(), loose)
+        out = {a: [] for a in range(d)}
+        for i in sorted(loose):
+            for a in loose[i]:
+                out[a].append(i)
+        return [(np.array(nodes, dtype=np.int64), a) for a, nodes in out.items() if nodes]
+
+    def _look_again(self, nodes: np.ndarray, tolerance: float, loose: dict) -> None:
+        """loose[i] = the pinned components of node i's mechanism, for every i in `nodes` (sorted)."""
+        import scipy.linalg
+
+        d = self.body.dim
+        where = np.full(self.body.n_nodes, -1, dtype=np.int64)
+        where[nodes] = np.arange(len(nodes))
+        at = where[self.bonds.pairs]
+        chosen = self.intact & (at >= 0).any(axis=1)
+        at, unit, beta = at[chosen], self.unit[chosen], self.beta[chosen]
+        block = np.zeros((len(nodes), d, d))
         outer = beta[:, None, None] * unit[:, :, None] * unit[:, None, :]
-        np.add.at(block, pairs[:, 0], outer)
-        np.add.at(block, pairs[:, 1], outer)
+        for end in (0, 1):
+            mine = at[:, end] >= 0
+            np.add.at(block, at[mine, end], outer[mine])
         values, vectors = np.linalg.eigh(block)
         top = values[:, -1:]
         null = values <= tolerance * top
-        out = {a: [] for a in range(d)}
-        for i in np.flatnonzero(null.any(axis=1) & (top[:, 0] > 0)):
-            Z = vectors[i][:, null[i]]                      # (d, r) null directions of node i
-            _, _, pivots = scipy.linalg.qr(Z.T, pivoting=True)
-            for a in pivots[:Z.shape[1]]:
-                out[int(a)].append(int(i))
-        return [(np.array(nodes, dtype=np.int64), a) for a, nodes in out.items() if nodes]
+        for j, i in enumerate(nodes.tolist()):
+            loose.pop(i, None)
+            if null[j].any() and top[j, 0] > 0:
+                Z = vectors[j][:, null[j]]                      # (d, r) null directions of node i
+                _, _, pivots = scipy.linalg.qr(Z.T, pivoting=True)
+                loose[i] = [int(a) for a in pivots[:Z.shape[1]]]
 
     def damage(self) -> np.ndarray:
         """Per node: the fraction of its bonds (those of the scene, after its cracks) now broken."""

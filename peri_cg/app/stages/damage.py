@@ -1,4 +1,4 @@
-"""Stage damage: a quasi-static crack at level 0 from the scene's [damage] section (issue 23 section 1).
+"""Stage damage: a quasi-static crack from the scene's [damage] section (issue 23), at level 0 or coarse-grained.
 
 `read(scene)` checks the section's values for make_plan (app/plan.py), so `check` and `run` refuse
 the same scenes with the same one-line error, and returns the plan's `damage` settings (None
@@ -11,6 +11,17 @@ without the section):
     monitor = "<region>"         the [[boundary]] whose load and displacement make the curve
     unbreakable = ["<region>"]   regions whose bonds never break (a bond with an end in one: grips, where a
                                  prescribed displacement concentrates the stretch)
+    solver = "level0"            how every solve is done (SOLVERS): "level0", K^0 reassembled and factored
+                                 after every change; "low_rank", one factorization of the intact K^0 and
+                                 Woodbury updates (damage/lowrank.py); "coarse", the exact coarse-grained body
+                                 (damage/coarse.py: level `level` of an exact hierarchy, a kept region of
+                                 level 0 that grows by the certificate). All three break the same bonds in
+                                 the same order (tests/test_damage_coarse.py); "low_rank" and "coarse" run on
+                                 one process.
+    level = 2, fraction = 0.5, radius = <horizon>, keep = ["<region>"]
+                                 "coarse" only: the coarse level, the certificate's threshold (a bond whose
+                                 stretch bound reaches fraction s0 moves into the kept region), the radius
+                                 around a damaged bond's ends that joins it, regions kept from the start
 
 The stage runs damage.quasistatic.run on the model's level-0 bonds (after the scene's cracks) and
 writes its files (app/stages/damage_files.py); report.json's "damage" holds the settings, s0 and
@@ -23,7 +34,12 @@ import numpy as np
 from peri_cg.app.stages.base import Context, Remap, Stage
 from peri_cg.errors import InputError
 
-DEFAULTS = {"rule": "all", "max_iterations": 100}
+DEFAULTS = {"rule": "all", "max_iterations": 100, "solver": "level0"}
+SOLVERS = ("level0", "low_rank", "coarse")
+COARSE_KEYS = {"level": "level = 2 (the coarse level of the exact hierarchy)",
+               "fraction": "fraction = 0.5 (the certificate's threshold, a fraction of s0 in (0, 1])",
+               "radius": "radius = 0.0 (the distance around a damaged bond's ends that joins the kept region)",
+               "keep": 'keep = ["<region>"] (regions kept at level 0 from the start)'}
 
 
 def read(scene) -> dict | None:
@@ -61,10 +77,92 @@ def read(scene) -> dict | None:
     if "monitor" in settings and settings["monitor"] not in boundary:
         raise scene.error("damage.monitor", f"{settings['monitor']!r} is no [[boundary]] region; use one of {boundary}")
     regions = [r["name"] for r in scene.section("region")]
-    for j, name in enumerate(settings.get("unbreakable", [])):
-        if name not in regions:
-            raise scene.error(f"damage.unbreakable[{j}]", f"{name!r} is no [[region]]; use one of {regions}")
+    for key in ("unbreakable", "keep"):
+        for j, name in enumerate(settings.get(key, [])):
+            if name not in regions:
+                raise scene.error(f"damage.{key}[{j}]", f"{name!r} is no [[region]]; use one of {regions}")
+    read_coarse(scene, settings)
     return settings
+
+
+def read_coarse(scene, settings: dict) -> None:
+    """The coarse solver's keys: only with solver = "coarse", each in its range."""
+    if settings["solver"] not in SOLVERS:  # the schema's choices already refuse it; kept for library callers
+        raise scene.error("damage.solver", f"must be one of {list(SOLVERS)}")
+    given = [key for key in COARSE_KEYS if key in settings]
+    if settings["solver"] != "coarse":
+        if given:
+            raise scene.error(f"damage.{given[0]}", f"is a key of the coarse solver; add solver = \"coarse\" or "
+                                                   f"remove it (solver is {settings['solver']!r})")
+        return
+    if settings.get("level", 2) < 1:
+        raise scene.error("damage.level", f"must be an integer >= 1, got {settings['level']}; e.g. "
+                                          f"{COARSE_KEYS['level']}")
+    fraction = settings.get("fraction", 0.5)
+    if not np.isfinite(fraction) or not 0.0 < fraction <= 1.0:
+        raise scene.error("damage.fraction", f"must lie in (0, 1], got {fraction!r}; e.g. {COARSE_KEYS['fraction']}")
+    radius = settings.get("radius", 0.0)
+    if not np.isfinite(radius) or radius < 0:
+        raise scene.error("damage.radius", f"must be a finite number >= 0, got {radius!r}; e.g. "
+                                           f"{COARSE_KEYS['radius']}")
+
+
+def coarse_keep(settings: dict, model) -> np.ndarray:
+    """The nodes the coarse solver retains from the start: the problem's and the `keep` regions'."""
+    keep = [model.problem.nodes_to_keep()] + [model.regions[name] for name in settings.get("keep", [])]
+    return np.unique(np.concatenate(keep).astype(np.int64))
+
+
+def level_error(scene, error: InputError):
+    """The selection's "at most N levels" as an error of damage.level (else the error itself)."""
+    if getattr(error, "field", None) != "coarsening.levels":
+        return error
+    return scene.error("damage.level", str(error).replace("; ask for fewer levels", "; use a lower damage.level"))
+
+
+def check_level(scene, plan, model, labels: np.ndarray) -> None:
+    """`check`'s test of the coarse solver's level against the body (the node selection alone)."""
+    from peri_cg.coarsening.selection import level_nodes
+
+    settings = plan.damage
+    if not settings or settings["solver"] != "coarse":
+        return
+    try:
+        level_nodes(model.body, settings.get("level", 2), coarse_keep(settings, model), labels, model.dof, "keep")
+    except InputError as error:
+        raise level_error(scene, error) from None
+
+
+def make_solver(context: Context, settings: dict, bondset, s0: np.ndarray):
+    """The quasistatic.run solver `settings["solver"]` names (read's SOLVERS)."""
+    from peri_cg.damage import quasistatic
+    from peri_cg.damage.coarse import CoarseExact
+    from peri_cg.damage.lowrank import Level0LowRank
+
+    kind, model, comm = settings["solver"], context.model, context.comm
+    if kind == "level0":
+        return quasistatic.Level0(bondset, comm)
+    if comm.getSize() > 1:
+        raise context.scene.error("damage.solver", f"{kind!r} runs on one process ({comm.getSize()} here); run "
+                                                   f"without mpiexec or use solver = \"level0\"")
+    if kind == "low_rank":
+        return Level0LowRank(bondset, model.problem, comm)
+    try:
+        return CoarseExact(bondset, model.problem, s0, comm, levels=settings.get("level", 2),
+                           radius=settings.get("radius"), fraction=settings.get("fraction", 0.5),
+                           keep=coarse_keep(settings, model))
+    except InputError as error:
+        raise level_error(context.scene, error) from None
+
+
+def solver_record(solver) -> dict:
+    """What report.json keeps of the solver: its factorizations, counts and times (and the certificate)."""
+    record = {"factorizations": int(solver.factorizations)}
+    for name in ("counts", "times", "certificate"):
+        if hasattr(solver, name):
+            record[name] = {k: (float(v) if isinstance(v, (float, np.floating)) else int(v))
+                            for k, v in getattr(solver, name).items()}
+    return record
 
 
 def run_damage(context: Context) -> None:
@@ -85,9 +183,10 @@ def run_damage(context: Context) -> None:
     per_material = criterion.per_material(model.materials, dim, model.horizon, section)
     run = quasistatic.Settings(settings["increments"], settings["rule"], settings["max_iterations"],
                                settings.get("monitor"))
-    result = quasistatic.run(bondset, model.problem, s0, run, context.comm)
+    solver = make_solver(context, settings, bondset, s0)
+    result = quasistatic.run(bondset, model.problem, s0, run, context.comm, solver=solver)
     record = {
-        "rule": run.rule, "increments": run.increments, "max_iterations": run.max_iterations,
+        "solver": settings["solver"], **solver_record(solver), "rule": run.rule, "increments": run.increments, "max_iterations": run.max_iterations,
         "criterion": settings["criterion"], "monitor": result.monitor,
         "materials": [{"material": int(i), "critical_stretch": s,
                        "energy_release_rate": criteria.energy_release_rate(s, model.materials[i], dim, model.horizon,
@@ -118,6 +217,7 @@ def markdown(report: dict) -> list[str]:
     (key, value), = d["criterion"].items()
     s0 = ", ".join(f"{m['critical_stretch']:.4e} (G0 {m['energy_release_rate']:.4g})" for m in d["materials"])
     rows = [("criterion", f"{key} = {value:g}"), ("s0 per material (G0 J/m^2)", s0),
+            ("solver (factorizations)", f"{d.get('solver', 'level0')} ({d.get('factorizations', '-')})"),
             ("rule", d["rule"]), ("increments run / given", f"{d['increments_run']} / {d['increments']}"),
             ("unbreakable bonds", d.get("unbreakable_bonds", 0)),
             ("solves (and increments scaled, K^0 unchanged)", f"{d['solves']} ({d.get('scaled', 0)})"),
@@ -127,7 +227,8 @@ def markdown(report: dict) -> list[str]:
             ("final load", f"{d['final_load']:.6g}"), ("separated", "yes" if d["separated"] else "no"),
             ("complete", "yes" if d["complete"] else "NO (state so far written)"), ("stop", d["stop"]),
             ("seconds", f"{d['seconds']:.2f}")]
-    return (["", "Damage (quasi-static crack at level 0; damage_curve.csv/.json/.png, damage_bonds.csv/.json, "
+    where = "on a coarse-grained body" if d.get("solver") == "coarse" else "at level 0"
+    return (["", f"Damage (quasi-static crack {where}; damage_curve.csv/.json/.png, damage_bonds.csv/.json, "
                  "damage.pvd, damage_crack.png):", "", "| quantity | value |", "|---|---|"]
             + [f"| {name} | {value} |" for name, value in rows])
 

@@ -66,7 +66,10 @@ def level_sizes(scene, plan, model: Model, labels: np.ndarray | None = None) -> 
     with remapped(scene, SELECTION_ERRORS):
         selected = level_nodes(model.body, plan.levels, keep_nodes(scene, plan, model), labels, model.dof,
                                plan.coarsening.floating)
+    from peri_cg.app.stages.damage import check_level  # [damage] solver = "coarse": its level vs the body
     from peri_cg.app.stages.dynamics_checks import check_counts  # [dynamics] counts vs floating blocks
+
+    check_level(scene, plan, model, labels)
 
     return check_counts(scene, plan, model, [len(nodes) for nodes, _ in selected])
 
