@@ -89,9 +89,28 @@ class LowRank(qs.Level0):
     def certify(self, u: np.ndarray) -> None:
         """After a solve (the coarse solver's certificate)."""
 
+    # --- K^0 of the intact bonds: K_0 + Delta, formed only when asked for (Level0.mechanisms) --------
+    @property
+    def K(self):
+        if self._K is None:
+            self._K = sp.csr_matrix(self.K0 + self.delta)
+            self._K.sort_indices()
+        return self._K
+
+    @K.setter
+    def K(self, value):
+        self._K = value
+
+    def level(self, labels=None):
+        """Level 0 for the problem's constraints and loads (which read no entry of K): on K_0's pattern."""
+        from peri_cg.coarsening.hierarchy import Level
+
+        body = self.bondset.body
+        return Level(0, np.arange(body.n_nodes), body.volumes.copy(), self.K0, self.bondset.dof, pieces=labels)
+
     # --- the protocol of quasistatic.run --------------------------------------------------------
     def update(self, change: BondChange) -> None:
-        self.K = change.apply(self.K)
+        self._K = None
         self.delta = sp.csr_matrix(self.delta + change.delta())
         self.counts["changes"] += 1
         self.need(self.bond_dofs(change.pairs))
@@ -208,11 +227,13 @@ class LowRank(qs.Level0):
         elif k:
             self.counts["dense"] += 1
             t1 = time.perf_counter()
-            dd = self.delta[D][:, D].toarray()
-            dp = self.delta[D][:, self.p] @ g if len(self.p) else np.zeros(k)
+            rows = self.delta[D]
+            dd = sp.csc_matrix(rows[:, D])     # sparse: a broken bond couples its two nodes alone
+            dp = rows[:, self.p] @ g if len(self.p) else np.zeros(k)
             iP = self.dpos[P]
             A = np.zeros((k + len(P), k + len(P)))
-            A[:k, :k] = np.eye(k) + self.Q @ dd
+            A[:k, :k] = (dd.T @ self.Q.T).T    # Q dd: k nnz(dd), not k^3
+            A[np.arange(k), np.arange(k)] += 1.0
             A[:k, k:] = -self.scale * self.Q[:, iP]
             A[k + np.arange(len(P)), iP] = 1.0
             rhs = np.concatenate([y - self.Q @ dp, vP])
@@ -231,7 +252,7 @@ class LowRank(qs.Level0):
         t2 = time.perf_counter()
         u = self.full(b, g, w)
         self.times["refine"] += time.perf_counter() - t2
-        residual = self.K @ u - b
+        residual = self.K0 @ u + self.delta @ u - b
         dof = self.bondset.dof
         forces = {}
         for c in problem.conditions:
