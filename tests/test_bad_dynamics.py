@@ -71,6 +71,21 @@ def heat(integrator, **dynamics):
     return apply
 
 
+def initial(**entry):
+    """The run started from one [[dynamics.initial]] (an initial displacement of the whole bar by
+    default; None deletes a key), with no load."""
+    def apply(scene):
+        fields = {"field": "displacement", "region": "all", "direction": [1.0], **entry}
+        scene["dynamics"].pop("load", None)
+        scene["dynamics"]["initial"] = [{k: v for k, v in fields.items() if v is not None}]
+        return scene
+    return apply
+
+
+def gaussian(**entry):
+    return initial(**{"profile": "gaussian", "centre": [0.6], "width": 0.1, **entry})
+
+
 def parameter(words=()):
     return ["dynamics.model[0].parameter", *words]
 
@@ -154,6 +169,30 @@ REFUSED = [
      ["dynamics.model[0].approximation", "first-order"]),
     (then(heat("backward_euler"), model(approximation="window", parameter=1.0)),
      ["dynamics.model[0].approximation", "'backward_euler'"]),
+    # initial fields ([[dynamics.initial]]): the physics' word, the profile's keys, the region's free DOFs
+    (initial(field="pressure"), ["dynamics.initial[0].field", "'pressure' is not one of"]),
+    (initial(field=None), ["dynamics.initial[0].field", "missing"]),
+    (then(heat("crank_nicolson"), initial(field="velocity")),
+     ["dynamics.initial[0].field", "no velocity", "field = 'temperature'"]),
+    (then(heat("backward_euler"), initial(field="displacement")),
+     ["dynamics.initial[0].field", "solid's word", "field = 'temperature'"]),
+    (initial(field="temperature"), ["dynamics.initial[0].field", "'displacement' or 'velocity'"]),
+    (gaussian(width=None), ["dynamics.initial[0].width", "needs its width"]),
+    (gaussian(width=0.0), ["dynamics.initial[0].width", "positive", "got 0.0"]),
+    (gaussian(width=-0.1), ["dynamics.initial[0].width", "positive"]),
+    (gaussian(centre=None), ["dynamics.initial[0].centre", "needs its centre, 1 coordinate,"]),
+    (gaussian(centre=[0.5, 0.5]), ["dynamics.initial[0].centre", "1 coordinate", "got [0.5, 0.5]"]),
+    (initial(centre=[0.5]), ["dynamics.initial[0].centre", "profile = 'gaussian' only"]),
+    (initial(width=0.1), ["dynamics.initial[0].width", "profile = 'gaussian' only"]),
+    (initial(direction=[1.0, 0.0]), ["dynamics.initial[0].direction", "needs 1 numbers"]),
+    (initial(amplitude=float("nan")), ["dynamics.initial[0].amplitude", "finite"]),
+    (initial(amplitude=float("inf"), field="velocity"), ["dynamics.initial[0].amplitude", "finite"]),
+    (initial(region="left"), ["dynamics.initial[0].region", "every DOF of its", "initial displacement"]),
+    (initial(region="middle"), ["dynamics.initial[0].region", "no region named 'middle'"]),
+    (initial(region={"interval": [[5.0], [6.0]]}), ["dynamics.initial[0].region", "selects no node"]),
+    (then(initial(field="velocity"), model(approximation="block_krylov", parameter=2, start="load")),
+     ["dynamics.model[0].start", "start = 'coarse'"]),
+    (dyn(load=None), ["dynamics.load", "nothing drives the run", "[[dynamics.initial]]"]),
 ]
 
 
@@ -254,6 +293,8 @@ RESULTS = [
     (load(function="harmonic", frequency=0.0, centre=None, width=None), zero("harmonic is zero at every step")),
     (tabulated([0.0, 1.0], [0.0, 0.0]), zero("tabulated is zero at every step")),
     (dyn(load=None, prescribed=[dict(PULSE, amplitude=0.0)]), zero("dynamics.prescribed[0].amplitude is 0")),
+    (initial(amplitude=0.0), zero("dynamics.initial[0].amplitude is 0")),
+    (gaussian(field="velocity"), exact_to_round_off),
     (lambda s: s, exact_to_round_off),
     (dyn(integrator="newmark", dt_fraction=5.0), stable_at_any_step),
     (then(dyn(integrator="newmark", dt_fraction=5.0),

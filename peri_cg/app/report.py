@@ -311,17 +311,20 @@ def damage(report: dict) -> list[str]:
 
 
 def dynamics(report: dict) -> list[str]:
-    """The dynamics stage's rows: level 0 (the reference) and every coarse model on its level."""
+    """The dynamics stage's rows: level 0 (the reference) and every coarse model on its level; with
+    initial fields, each model's initial_error (the part of the initial state it cannot represent)."""
     d = report.get("dynamics")
     if not d:
         return []
+    started = bool(d.get("initial"))
     lines = ["", f"Dynamics: {d['integrator']}, dt = {d['dt']:.4e} ({d['limit_rule']} of level 0 = {d['limit']:.4e}), "
                  f"{d['steps']} steps to t = {d['end_time']:.4e}, {d['free_dofs']} free level-0 DOFs; errors at "
                  f"the retained DOFs over the short window ({d['short_window_steps']} steps) and the whole run "
                  f"(dynamics_history.csv/.png, dynamics_energy.csv/.png, dynamics_*.pvd):", "",
              "| approximation | knob | level | dt | steps | set-up s | s per simulated s | cost vs level 0 | "
-             "work vs level 0 | memory bytes | error short | error long | energy drift |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "work vs level 0 | memory bytes | error short | error long | energy drift |"
+             + (" initial error |" if started else ""),
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|" + ("---:|" if started else "")]
     number = lambda value, form: "-" if value is None else format(value, form)  # noqa: E731
     for r in d["rows"]:
         lines.append(f"| {r.get('model', r['method'])} | {r.get('knob', r['parameter'])} | {r['level']} | "
@@ -329,7 +332,8 @@ def dynamics(report: dict) -> list[str]:
                      f"{r['setup_seconds']:.3f} | {number(r.get('seconds_per_time'), '.3g')} | "
                      f"{number(r.get('cost_ratio'), '.3g')} | {number(r.get('work_ratio'), '.3g')} | "
                      f"{r['memory_bytes']} | {r['error_short']:.2e} | {r['error_long']:.2e} | "
-                     f"{r['energy_drift']:.1e} |")
+                     f"{r['energy_drift']:.1e} |"
+                     + (f" {number(r.get('initial_error'), '.2e')} |" if started else ""))
     shared = {r["level"]: r["shared_setup_seconds"] for r in d["rows"] if r.get("shared_setup_seconds")}
     if shared:
         lines += ["", "Shared set-up (each level's fixed-interface eigendecomposition, computed once and charged to "

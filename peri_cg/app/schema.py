@@ -90,6 +90,12 @@ SCHEMA: dict[str, Any] = {
                       "duration": (NUM, False, None), "frequency": (NUM, False, None), "phase": (NUM, False, None),
                       "times": (list, False, None), "values": (list, False, None)})),
                   "prescribed": (list, False, DRIVE),
+                  # u(0), v(0) (a solid) or T(0) (diffusion): dynamics_checks.check_initial; centre is a point here
+                  "initial": (list, False, {
+                      "field": (str, True, ("displacement", "velocity", "temperature")),
+                      "region": ((str, dict), True, None), "direction": (list, True, None),
+                      "amplitude": (NUM, False, None), "profile": (str, False, ("uniform", "gaussian")),
+                      "centre": (list, False, None), "width": (NUM, False, None)}),
                   "model": (list, False, {"approximation": (str, True, ("exact",) + tuple(APPROXIMATIONS)),
                                           "parameter": (NUM, False, None), "levels": (list, False, None),
                                           "by": (str, False, ("lowest", "participation")),

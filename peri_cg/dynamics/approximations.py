@@ -55,7 +55,11 @@ class NotPassive(InputError):
 @dataclasses.dataclass(eq=False)
 class Coarse:
     """A coarse model ready to run: its system, how fine free-DOF loads map onto its coordinates,
-    its auxiliary coordinates and the bytes its operators hold."""
+    its auxiliary coordinates, the bytes its operators hold, and how a fine state (an initial
+    displacement or velocity) maps onto its coordinates (`start`) and back (`lift`): the modal
+    models' ModalModel.coordinates and lift (u_c, T u_c + Psi z), the others' the kept DOFs and
+    (u_c, T u_c), the floating DOFs at their static equilibrium. x - lift(start(x)) is the part of a
+    fine state the model cannot represent (study.py initial_error)."""
 
     name: str
     parameter: object
@@ -63,6 +67,8 @@ class Coarse:
     project: Callable            # fine free-DOF vector -> model coordinates (loads)
     n_aux: int
     memory_bytes: int
+    start: Callable              # fine free-DOF state -> model coordinates (initial fields)
+    lift: Callable               # model coordinates -> fine free-DOF state
 
     def load(self, load: Load) -> Load:
         return Load(self.project(load.pattern), load.function)
@@ -70,20 +76,27 @@ class Coarse:
 
 def from_modal(model: kr.ModalModel, parameter) -> Coarse:
     return Coarse(model.name, parameter, model.system(), model.coordinates_transpose, model.n_aux,
-                  model.memory_bytes())
+                  model.memory_bytes(), model.coordinates, model.lift)
+
+
+def kept(s: kr.Split) -> Callable:
+    """A fine free-DOF vector's kept part: a static or memory model's start (and its loads' map)."""
+    return lambda x: x[s.coarse]
 
 
 def from_memory(s: kr.Split, name: str, parameter, kernels: np.ndarray | None = None, memory=None) -> Coarse:
     memory = kr.Convolution(kernels) if memory is None else memory
     system = LinearSystem(s.M_c, s.static, label=f"{s.label} {name} ({parameter})", memory=memory)
-    return Coarse(name, parameter, system, lambda x: x[s.coarse], memory.n_aux, memory.memory_bytes + kr.nbytes(s.static))
+    return Coarse(name, parameter, system, kept(s), memory.n_aux, memory.memory_bytes + kr.nbytes(s.static),
+                  kept(s), s.static_lift)
 
 
 # -- reduced bases ----------------------------------------------------------------------------------
 def lumped_static(s: kr.Split, parameter: np.ndarray, **_) -> Coarse:
     """K^m with the level's own lumped masses `parameter` (aggregated to the retained nodes, per DOF)."""
     system = LinearSystem(np.asarray(parameter, float), s.static, label=f"{s.label} lumped static")
-    return Coarse("lumped static", "-", system, lambda x: x[s.coarse], 0, kr.nbytes(s.static) + system.M.nbytes)
+    return Coarse("lumped static", "-", system, kept(s), 0, kr.nbytes(s.static) + system.M.nbytes, kept(s),
+                  s.static_lift)
 
 
 GUYAN_MASSES = ("consistent", "lumped")
@@ -113,7 +126,7 @@ def guyan(s: kr.Split, parameter="-", mass: str = "consistent", **_) -> Coarse:
         # what a step holds, as for the consistent one (ModalModel.memory_bytes): K^m and the mass; T is
         # the level's split's (shared by its models), used once to project the load's pattern
         return Coarse("guyan lumped", parameter, system, lambda x: x[s.coarse] + s.T.T @ x[s.floating], 0,
-                      kr.nbytes(s.static) + M.nbytes)
+                      kr.nbytes(s.static) + M.nbytes, kept(s), s.static_lift)
     condensed_mass(s, mass)      # names an unknown kind
     n_f = len(s.floating)
     return from_modal(kr.ModalModel(s, np.zeros((n_f, 0)), np.zeros(0), name="guyan"), parameter)

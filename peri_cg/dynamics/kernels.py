@@ -87,6 +87,18 @@ class Split:
     def restrict(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return u[self.coarse], u[self.floating]
 
+    def assemble(self, u_c: np.ndarray, u_f: np.ndarray) -> np.ndarray:
+        """The free-DOF vector of its kept part u_c and floating part u_f (`restrict` undone)."""
+        u = np.zeros(self.system.n)
+        u[self.coarse], u[self.floating] = u_c, u_f
+        return u
+
+    def static_lift(self, y: np.ndarray) -> np.ndarray:
+        """The fine state of a model whose first n_c coordinates are u_c, the floating DOFs at their
+        static equilibrium T u_c (the rest of y, a memory's or nothing, ignored)."""
+        u_c = y[:self.n_c]
+        return self.assemble(u_c, self.T @ u_c)
+
 
 def split(system: LinearSystem, coarse, static: np.ndarray | None = None, label: str = "coarse") -> Split:
     """Split `system` (lumped M) into the kept DOFs `coarse` and the rest. `static`: K^m as the static
@@ -192,6 +204,12 @@ class ModalModel:
         """y = (u_c, Psi^T M_f (u_f - T u_c)) of a fine state u (exact when Psi spans the floating space)."""
         u_c, u_f = self.split.restrict(u)
         return np.concatenate([u_c, self.Psi.T @ (self.split.M_f * (u_f - self.split.T @ u_c))])
+
+    def lift(self, y: np.ndarray) -> np.ndarray:
+        """The fine free-DOF state of coordinates y = (u_c, z): u_c on the kept DOFs, T u_c + Psi z on
+        the floating ones (`coordinates` undone: lift(coordinates(u)) = u when Psi spans the floating space)."""
+        n_c = self.split.n_c
+        return self.split.assemble(y[:n_c], self.split.T @ y[:n_c] + self.Psi @ y[n_c:])
 
     def memory_bytes(self) -> int:
         r = self.split.n_c + self.n_aux     # the dense mass (and damping), K^m as stored, and Omega^2

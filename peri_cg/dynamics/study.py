@@ -24,6 +24,13 @@ linear interpolation in time to level 0's times, and measured:
                               term's stored numbers, per step, over dt, against level 0's (`step_work`)
     shared_setup_seconds      an eigendecomposition shared by several models of a level (charged once:
                               not in setup_seconds, shown here on every row that uses it)
+    initial_error             max over the initial fields x given (Runner.initial: u0, v0) of
+                              ||x - lift(start(x))||_M / ||x||_M, M level 0's lumped mass on the free DOFs:
+                              the part of the initial state the model cannot represent (approximations.Coarse
+                              start and lift; 0 for level 0, NaN without initial fields)
+
+Every row starts from `Runner.initial` (the fine u(0), v(0) on the free DOFs; at rest by default),
+mapped onto each model's coordinates by its `start` (u0 and v0 alike).
 """
 from __future__ import annotations
 
@@ -36,7 +43,7 @@ import numpy as np
 from peri_cg.dynamics import approximations as ap
 from peri_cg.dynamics import kernels as kr
 from peri_cg.dynamics.integrators import History
-from peri_cg.dynamics.loads import Load
+from peri_cg.dynamics.loads import Initial, Load
 from peri_cg.dynamics.systems import LinearSystem
 from peri_cg.linalg.blocks import to_arrays
 
@@ -67,6 +74,7 @@ class Row:
     cost_ratio: float = float("nan")
     shared_setup_seconds: float = 0.0
     work_ratio: float = float("nan")
+    initial_error: float = float("nan")
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -93,6 +101,25 @@ def resample(history: History, times: np.ndarray) -> History:
     return History(np.asarray(times, float), observed, energy)
 
 
+def initial_error(initial: Initial, start: Callable, lift: Callable, mass: np.ndarray) -> float:
+    """max over the fields `initial` gives (u0, v0) of ||x - lift(start(x))||_M / ||x||_M with the
+    lumped `mass` (0 for a zero field; NaN when none is given): what a model loses of the state."""
+    def norm(x):
+        return float(np.sqrt(x @ (mass * x)))
+
+    errors = []
+    for x in (initial.u0, initial.v0):
+        if x is not None:
+            x = np.asarray(x, float)
+            errors.append(norm(x - lift(start(x))) / norm(x) if norm(x) > 0 else 0.0)
+    return max(errors) if errors else float("nan")
+
+
+def started(initial: Initial, start: Callable) -> Initial:
+    """`initial` in a model's coordinates: `start` of u0 and of v0 (those given)."""
+    return Initial(*(None if x is None else start(np.asarray(x, float)) for x in (initial.u0, initial.v0)))
+
+
 def step_work(system: LinearSystem) -> float:
     """Numbers a central-difference step reads: K's stored entries, the mass solve's (n for a lumped
     mass, n^2 for a dense one's inverse), C's (n^2) and a memory term's stored numbers."""
@@ -111,7 +138,9 @@ def energy_loss(history: History) -> float:
 
 @dataclasses.dataclass
 class Runner:
-    """The integrator, load, steps and windows shared by every row; `reference` the level-0 history."""
+    """The integrator, load, steps and windows shared by every row; `reference` the level-0 history;
+    `initial` the fine state every row starts from (on level 0's free DOFs), `mass` level 0's lumped
+    masses there (initial_error; set by level0())."""
 
     integrator: object
     load: Load
@@ -128,6 +157,8 @@ class Runner:
     work_per_time0: float | None = None      # level 0's (work_ratio); set by level0()
     native: History | None = None    # the latest row's run with energies at its own step
     integrator_of: object = None     # the latest row's integrator (its own dt)
+    initial: Initial = dataclasses.field(default_factory=Initial)   # u(0), v(0) on level 0's free DOFs
+    mass: np.ndarray | None = None   # level 0's lumped masses on its free DOFs (initial_error)
 
     def limit(self, system: LinearSystem) -> float:
         """The system's stability limit for this integrator's order (NaN for a memory model)."""
@@ -144,25 +175,31 @@ class Runner:
         dt = self.fraction * limit
         return dt0 if abs(dt / dt0 - 1.0) <= SAME_STEP else dt
 
-    def timed(self, system: LinearSystem, load: Load, integrator=None, steps: int | None = None):
-        """A run without energies, and its seconds per step (the best of `repeats` runs)."""
+    def timed(self, system: LinearSystem, load: Load, integrator=None, steps: int | None = None,
+              initial: Initial | None = None):
+        """A run without energies from `initial` (default: the runner's), and its seconds per step (the
+        best of `repeats` runs)."""
         integrator, steps = integrator or self.integrator, steps or self.steps
+        initial = self.initial if initial is None else initial
         best = np.inf
         for _ in range(self.repeats):
             t0 = time.perf_counter()
-            history = integrator.run(system, load, steps, energies=False)
+            history = integrator.run(system, load, steps, initial, energies=False)
             best = min(best, time.perf_counter() - t0)
         return history, best / steps
 
     def row(self, method: str, parameter, system: LinearSystem, load: Load, setup: float, n_aux: int,
-            memory_bytes: int, level: int, shared: float = 0.0) -> Row:
+            memory_bytes: int, level: int, shared: float = 0.0, initial: Initial | None = None,
+            lost: float = float("nan")) -> Row:
+        """A model's row, run from `initial` (its coordinates; default the runner's), `lost` its initial_error."""
         dt0, end = self.integrator.dt, self.steps * self.integrator.dt
         dt = self.model_step(system)
         integrator = self.integrator if dt == dt0 else type(self.integrator)(dt)
         steps = self.steps if dt == dt0 else int(np.ceil(end / dt - 1e-9))
         self.integrator_of = integrator
-        history, per_step = self.timed(system, load, integrator, steps)
-        energies = self.native = integrator.run(system, load, steps)
+        initial = self.initial if initial is None else initial
+        history, per_step = self.timed(system, load, integrator, steps, initial)
+        energies = self.native = integrator.run(system, load, steps, initial)
         times = dt0 * np.arange(self.steps + 1)
         history, self.last = resample(history, times), resample(energies, times)
         ref = history.observed if self.reference is None else self.reference.observed
@@ -175,18 +212,23 @@ class Runner:
         return Row(method, parameter, level, n_aux, setup, per_step, memory_bytes,
                    trajectory_error(history.observed, ref, self.short + 1),
                    trajectory_error(history.observed, ref, self.steps + 1), energies.drift(), energy_loss(energies),
-                   limit, dt, steps, per_time, per_time / self.seconds_per_time0, shared, work / self.work_per_time0)
+                   limit, dt, steps, per_time, per_time / self.seconds_per_time0, shared, work / self.work_per_time0,
+                   lost)
 
     def level0(self, system: LinearSystem, coarse: np.ndarray) -> Row:
-        """The reference row: level 0 observed at the retained DOFs."""
+        """The reference row: level 0 observed at the retained DOFs, run from `initial`."""
         system.observed = coarse
+        if self.mass is None:
+            self.mass = system.M
         if self.fraction is None:
             self.fraction = self.integrator.dt / self.limit(system)
         self.reference, _ = self.timed(system, self.load)
         K = system.K
         memory = int(getattr(K, "data", K).nbytes + getattr(K, "indices", np.zeros(0)).nbytes + system.M.nbytes)
         self.seconds_per_time0 = self.work_per_time0 = None
-        return self.row("level 0", "-", system, self.load, 0.0, 0, memory, 0)
+        same = lambda x: x  # noqa: E731  (level 0 holds every state)
+        return self.row("level 0", "-", system, self.load, 0.0, 0, memory, 0,
+                        lost=initial_error(self.initial, same, same, self.mass))
 
     def coarse(self, build: Callable[[], ap.Coarse], extra_setup: float = 0.0, shared: float = 0.0) -> Row:
         """A coarse model's row: `extra_setup` seconds are charged to it, `shared` seconds (a decomposition
@@ -195,7 +237,14 @@ class Runner:
         model = build()
         setup = time.perf_counter() - t0 + extra_setup
         return self.row(model.name, model.parameter, model.system, model.load(self.load), setup, model.n_aux,
-                        model.memory_bytes, self.level, shared)
+                        model.memory_bytes, self.level, shared, *self.mapped(model.start, model.lift))
+
+    def mapped(self, start: Callable, lift: Callable) -> tuple[Initial, float]:
+        """(the runner's initial state in a model's coordinates, the model's initial_error)."""
+        if self.mass is None and (self.initial.u0 is not None or self.initial.v0 is not None):
+            raise ValueError("Runner.mass: level 0's lumped masses on the free DOFs are needed to measure "
+                             "initial_error; run level0() first or pass mass=")
+        return started(self.initial, start), initial_error(self.initial, start, lift, self.mass)
 
     def oracle(self, s: kr.Split, dt: float) -> Row:
         t0 = time.perf_counter()
@@ -203,7 +252,8 @@ class Runner:
         setup = time.perf_counter() - t0
         load = Load(self.load.pattern[s.coarse], self.load.function)
         return self.row("exact convolution", "-", system, load, setup, system.memory.n_aux,
-                        system.memory.memory_bytes + s.K_cc.nbytes, self.level)
+                        system.memory.memory_bytes + s.K_cc.nbytes, self.level, 0.0,
+                        *self.mapped(ap.kept(s), s.static_lift))
 
 
 def timed_spectrum(s: kr.Split):

@@ -4,10 +4,11 @@
 make_plan (app/plan.py) and returns the plan's `dynamics` settings (None without the section); what
 needs the step or the level is checked here again once they are known. The stage builds the
 level-0 system on the free DOFs (the [[boundary]] displacement DOFs held at zero, the [[dynamics.prescribed]] DOFs
-moving as prescribed), its loads, and runs level 0 (the reference) and every [[dynamics.model]] on
-each of its levels through peri_cg.dynamics.study.Runner, with the same integrator, each model at its
-own step (`dynamics.step = "own"`, the default: dt_fraction times its own limit, level 0's for memory
-models; study.py) or at level 0's (`"common"`), resampled to level 0's times. The fixed-interface
+moving as prescribed), its loads and its initial state ([[dynamics.initial]]: dynamics_model.initial_state;
+each coarse model starts from its own coordinates of it, study.py initial_error), and runs level 0
+(the reference) and every [[dynamics.model]] on each of its levels through peri_cg.dynamics.study.Runner,
+with the same integrator, each model at its own step (`dynamics.step = "own"`, the default:
+dt_fraction times its own limit, level 0's for memory models; study.py) or at level 0's (`"common"`), resampled to level 0's times. The fixed-interface
 decomposition shared by a level's models is charged once (shared_setup_seconds). Each
 run is checked: its energy balance holds to round-off (central differences, Newmark, Crank-Nicolson:
 else an error naming the model, its approximation and knob) or within DRIFT_WARN (the Euler schemes:
@@ -177,9 +178,14 @@ def check_energy(context: Context, field: str, what: str, row, history, fix: str
 
 
 def zero_response(context: Context, free: np.ndarray, times: np.ndarray) -> str:
-    """Why level 0 does not move: each driver's amplitude, direction or function zero over the run's
-    `times`, or its region held by displacement conditions."""
+    """Why level 0 does not move: each driver's or initial field's amplitude, direction or function
+    zero over the run's `times`, or a load's region held by displacement conditions."""
     causes = []
+    for j, entry, _ in dynamics_model.initial_fields(context.scene, context.model):
+        field = f"dynamics.initial[{j}]"
+        causes.append(f"{field}.amplitude is 0" if entry.get("amplitude", 1.0) == 0 else
+                      f"{field}.direction is zero" if not any(entry["direction"]) else
+                      f"{field}: its {entry['field']} is zero on the free DOFs")
     for kind, j, entry, nodes in drivers(context.scene, context.model):
         field, dof = f"dynamics.{kind}[{j}]", context.model.dof
         if entry.get("amplitude", 1.0) == 0:
@@ -204,9 +210,10 @@ def run_dynamics(context: Context) -> None:
 
     settings, hierarchy = context.plan.dynamics, context.hierarchy
     system, free, load = level0_system(context)
+    initial = dynamics_model.initial_state(context.scene, context.model, free)
     dt, steps, short, limit, rule = step_and_count(context, system)
     integrator = integrators.make(settings["integrator"], dt)
-    pace = dict(step=settings.get("step", "own"), fraction=dt / limit)
+    pace = dict(step=settings.get("step", "own"), fraction=dt / limit, initial=initial, mass=system.M)
     runner = Runner(integrator, load, steps, short, level=0, **pace)
     rows = [runner.level0(system, np.arange(system.n))]
     scale = {"ratio": dt / limit}
@@ -223,7 +230,7 @@ def run_dynamics(context: Context) -> None:
     cases = []  # which case each level is in: the load's spectrum against the level's cut-off (issue 22)
     for m in sorted({m for spec in settings["models"] for m in spec["levels"]}):
         s = kr.level_split(hierarchy, m, system, free)
-        if integrator.order == 2 and np.any(reference.observed):
+        if integrator.order == 2 and np.any(reference.observed) and drivers(context.scene, context.model):
             cases.append(cutoff.classify(load.function, reference.times, s, m))
             context.notes.append(f"dynamics, level {m}: {cases[-1].sentence()}")
         level_runner = Runner(integrator, load, steps, short, level=m, seconds_per_time0=rows[0].seconds_per_time,
@@ -244,6 +251,7 @@ def run_dynamics(context: Context) -> None:
     shared = {label: seconds for label, (_, seconds) in spectra.items()}
     context.dynamics = {"integrator": settings["integrator"], "dt": dt, "steps": steps, "end_time": steps * dt,
                         "step": pace["step"], "dt_fraction": pace["fraction"], "shared_setup_seconds": shared,
+                        "initial": [entry["field"] for entry in settings.get("initial", [])],
                         "short_window_steps": short, "limit": limit, "limit_rule": rule,
                         "stable_at_any_step": settings["integrator"] not in EXPLICIT,
                         "free_dofs": int(system.n), "rows": [r.as_dict() for r in rows],

@@ -2,7 +2,9 @@
 and the models' counts against each level's floating block (`check_counts`, with the level sizes of
 `check` and of the run: stages/model.py level_sizes). Every error names its field
 (`dynamics.model[j].parameter`, ...) and a fix; what needs the step or the level is checked again
-by the stage (app/stages/dynamics.py) once they are known, with the same words.
+by the stage (app/stages/dynamics.py) once they are known, with the same words. The initial fields
+([[dynamics.initial]]): their words and profiles here (`check_initial`), their regions, directions
+and free DOFs against the model (dynamics_model.initial_state, by `check` and the run alike).
 
 The knob of each approximation (`KNOBS`, docs/scenes.md [dynamics]):
 
@@ -19,6 +21,8 @@ import math
 
 import numpy as np
 
+from peri_cg.app.words import WORDS
+
 FUNCTIONS = {"pulse": ("amplitude", "centre", "width"), "ramp": ("amplitude", "duration"),
              "harmonic": ("amplitude", "frequency"), "tabulated": ("times", "values")}
 FIRST_ORDER = ("forward_euler", "backward_euler", "crank_nicolson")
@@ -32,6 +36,8 @@ KNOBS = {"craig_bampton": ("count", "fixed-interface modes"), "block_krylov": ("
          "damped_bath": ("time", "the bath's decay time tau"), "window": ("time", "the window's width tau")}
 CENTRAL_ONLY = ("window", "exponential_sum", "sharp_cut")   # kernels of central differences
 SECOND_ORDER_ONLY = CENTRAL_ONLY + ("damped_bath",)       # memory or damping: none in the theta schemes
+# The initial fields of each physics ([[dynamics.initial]] field): a solid's u(0), v(0); diffusion's T(0).
+INITIAL_FIELDS = {"solid": ("displacement", "velocity"), "diffusion": (WORDS["diffusion"]["field"],)}
 
 
 def read(scene, levels: int, outputs: dict) -> dict | None:
@@ -79,8 +85,11 @@ def read(scene, levels: int, outputs: dict) -> dict | None:
     for kind in ("load", "prescribed"):
         for j, entry in enumerate(table.get(kind, [])):
             check_drive(error, f"{kind}[{j}]", entry)
-    if not table.get("load") and not table.get("prescribed"):
-        raise error("load", "nothing drives the run; add a [[dynamics.load]] or [[dynamics.prescribed]]")
+    for j, entry in enumerate(table.get("initial", [])):
+        check_initial(error, f"initial[{j}]", entry, law, scene.dim)
+    if not table.get("load") and not table.get("prescribed") and not table.get("initial"):
+        raise error("load", "nothing drives the run; add a [[dynamics.load]], a [[dynamics.prescribed]] or "
+                            "an initial field [[dynamics.initial]]")
     models = []
     for j, entry in enumerate(table.get("model", [])):
         name = entry["approximation"]
@@ -89,6 +98,10 @@ def read(scene, levels: int, outputs: dict) -> dict | None:
         for key, owner in OPTIONS.items():
             if key in entry and name != owner:
                 raise error(f"model[{j}].{key}", f"is an option of {owner!r} only; remove it")
+        if entry.get("start") == "load" and not table.get("load") and not table.get("prescribed"):
+            raise error(f"model[{j}].start", "'load' starts the Ritz vectors from the load's pattern, and this "
+                                             "scene has no [[dynamics.load]] or [[dynamics.prescribed]]; use "
+                                             "start = 'coarse'")
         chosen = entry.get("levels", list(range(1, levels + 1)))
         if not chosen:
             raise error(f"model[{j}].levels", "no coarse level: set coarsening.levels >= 1")
@@ -124,6 +137,40 @@ def check_drive(error, field: str, entry: dict) -> None:
         times = entry["times"]
         if len(times) != len(entry["values"]) or not times or np.any(np.diff(times) <= 0):
             raise error(f"{field}.times", "needs increasing times, as many as values")
+
+
+def check_initial(error, field: str, entry: dict, law: str, dim: int) -> None:
+    """An initial field's word (`INITIAL_FIELDS` of the scene's physics: app/words.py) and its profile:
+    centre (dim coordinates) and width (> 0, the standard deviation) with "gaussian" only, and both
+    there. Its region, direction and free DOFs: dynamics_model.initial_fields, against the model."""
+    physics = "diffusion" if law == "diffusion" else "solid"
+    word = entry["field"]
+    if word not in INITIAL_FIELDS[physics]:
+        if physics == "diffusion":
+            why = ("a diffusion scene is first order in time: it has no velocity, only an initial "
+                   if word == "velocity" else "is a solid's word; a diffusion scene's field is the ")
+            raise error(f"{field}.field", f"{word!r} {why}{WORDS['diffusion']['field']} (law {law!r}): "
+                                          f"use field = {WORDS['diffusion']['field']!r}")
+        raise error(f"{field}.field", f"{word!r} is a diffusion scene's word, and this scene's law is {law!r}: "
+                                      f"use field = 'displacement' or 'velocity'")
+    profile = entry.get("profile", "uniform")
+    if profile == "uniform":
+        for key in ("centre", "width"):
+            if key in entry:
+                raise error(f"{field}.{key}", f"is a key of profile = 'gaussian' only; remove {key} or set "
+                                              f"profile = 'gaussian'")
+        return
+    if "width" not in entry:
+        raise error(f"{field}.width", "a gaussian profile needs its width (the standard deviation): width = ...")
+    if not entry["width"] > 0:
+        raise error(f"{field}.width", f"must be positive (the Gaussian's standard deviation), got "
+                                      f"{entry['width']}; e.g. width = 0.1")
+    centre = entry.get("centre")
+    if centre is None or len(centre) != dim or \
+            any(isinstance(x, bool) or not isinstance(x, (int, float)) for x in centre):
+        coordinates = f"{dim} coordinate{'s' * (dim > 1)}"
+        raise error(f"{field}.centre", f"a gaussian profile needs its centre, {coordinates}, got {centre!r}; "
+                                       f"e.g. centre = {[0.5] * dim}")
 
 
 def check_integrator(error, field: str, name: str, integrator: str) -> None:

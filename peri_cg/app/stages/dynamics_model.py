@@ -1,6 +1,7 @@
-"""The model of a scene's [dynamics]: driven regions, history nodes, loads, and the level-0 system on
-the free DOFs with its stability limit. Used by the stage (app/stages/dynamics.py) and, for the
-checks that need level 0's step before anything is built, by app/stages/dynamics_checks.py.
+"""The model of a scene's [dynamics]: driven regions, initial fields, history nodes, loads, and the
+level-0 system on the free DOFs with its initial state and stability limit. Used by the stage
+(app/stages/dynamics.py) and, for the checks that need level 0's step before anything is built, by
+app/stages/dynamics_checks.py.
 """
 from __future__ import annotations
 
@@ -13,26 +14,80 @@ LEVEL0 = types.SimpleNamespace(local=np.asarray)   # level 0's local numbering o
 
 def drivers(scene, model) -> list[tuple[str, int, dict, np.ndarray]]:
     """(kind, index, entry, level-0 nodes) of every [[dynamics.load]] and [[dynamics.prescribed]]."""
-    from peri_cg.app.build import resolve_region
-
     table, out = scene.data["dynamics"], []
     for kind in ("load", "prescribed"):
         for j, entry in enumerate(table.get(kind, [])):
             field = f"dynamics.{kind}[{j}]"
-            nodes = resolve_region(scene, f"{field}.region", entry["region"], model.body, model.regions, model.tags)
-            if len(entry["direction"]) != model.dof or not all(isinstance(v, (int, float)) for v in entry["direction"]):
-                raise scene.error(f"{field}.direction", f"needs {model.dof} numbers, got {entry['direction']!r}")
-            out.append((kind, j, entry, nodes))
+            out.append((kind, j, entry, region_of(scene, model, field, entry)))
     return out
 
 
+def region_of(scene, model, field: str, entry: dict) -> np.ndarray:
+    """The level-0 nodes of an entry's region (app/build.py resolve_region), its direction checked:
+    one number per DOF."""
+    from peri_cg.app.build import resolve_region
+
+    nodes = resolve_region(scene, f"{field}.region", entry["region"], model.body, model.regions, model.tags)
+    direction = entry["direction"]
+    if len(direction) != model.dof or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                              for v in direction):
+        raise scene.error(f"{field}.direction", f"needs {model.dof} numbers (one per DOF), got {direction!r}")
+    return nodes
+
+
+def initial_fields(scene, model) -> list[tuple[int, dict, np.ndarray]]:
+    """(index, entry, level-0 nodes) of every [[dynamics.initial]]."""
+    return [(j, entry, region_of(scene, model, f"dynamics.initial[{j}]", entry))
+            for j, entry in enumerate(scene.data["dynamics"].get("initial", []))]
+
+
+def constrained_dofs(scene, model) -> np.ndarray:
+    """Level-0 DOFs not in the free system: the [[boundary]] displacement DOFs and the [[dynamics.prescribed]] ones."""
+    dof = model.dof
+    fixed = model.problem.constraints(LEVEL0)[0] if model.problem.conditions else np.zeros(0, int)
+    prescribed = [(dof * nodes[:, None] + np.arange(dof)).ravel() for kind, _, _, nodes in drivers(scene, model)
+                  if kind == "prescribed"]
+    return np.unique(np.concatenate([fixed] + prescribed)).astype(int)
+
+
+def initial_state(scene, model, free: np.ndarray):
+    """The fine `Initial(u0, v0)` on the `free` DOFs of the [[dynamics.initial]] fields (u0 the
+    displacement or temperature, v0 the velocity; None for a field not given, entries of one field
+    add): each entry amplitude * direction on its region's nodes, times exp(-|x - centre|^2 / (2
+    width^2)) for a gaussian profile. Constrained DOFs keep their prescribed values (not in `free`):
+    an entry whose region has none free is an error naming it; of a partly held region the free
+    DOFs take the field."""
+    from peri_cg.dynamics.loads import Initial
+
+    dof, points = model.dof, model.body.points
+    fields: dict = {}
+    for j, entry, nodes in initial_fields(scene, model):
+        dofs = (dof * nodes[:, None] + np.arange(dof)).ravel()
+        if not np.isin(dofs, free).any():
+            raise scene.error(f"dynamics.initial[{j}].region", f"every DOF of its {len(nodes)} nodes is held (a "
+                                                                f"[[boundary]] displacement or a [[dynamics.prescribed]]), "
+                                                                f"so the initial {entry['field']} sets nothing; "
+                                                                f"choose a region with free nodes")
+        values = np.full(len(nodes), float(entry.get("amplitude", 1.0)))
+        if entry.get("profile", "uniform") == "gaussian":
+            distance2 = np.sum((points[nodes] - np.asarray(entry["centre"], float)) ** 2, axis=1)
+            values *= np.exp(-0.5 * distance2 / entry["width"] ** 2)
+        shape = np.zeros((model.body.n_nodes, dof))
+        shape[nodes] = values[:, None] * np.asarray(entry["direction"], float)
+        key = "v0" if entry["field"] == "velocity" else "u0"
+        fields[key] = fields.get(key, 0.0) + shape.ravel()[free]
+    return Initial(fields.get("u0"), fields.get("v0"))
+
+
 def history_nodes(scene, model) -> np.ndarray:
-    """Nodes nearest dynamics.history_nodes (default: the centroid of the first driven region, the body's centre)."""
+    """Nodes nearest dynamics.history_nodes (default: the centroid of the first driven region, or of the
+    first initial field's without one, and the body's centre)."""
     from peri_cg.model.body import nearest_node
 
     points = scene.data["dynamics"].get("history_nodes")
     if points is None:
-        first = drivers(scene, model)[0][3]
+        driven = drivers(scene, model)
+        first = driven[0][3] if driven else initial_fields(scene, model)[0][2]
         points = [model.body.points[first].mean(axis=0).tolist(), model.body.points.mean(axis=0).tolist()]
     out = []
     for j, x in enumerate(points):
@@ -44,7 +99,11 @@ def history_nodes(scene, model) -> np.ndarray:
 
 
 def kept_nodes(scene, plan, model) -> list[np.ndarray]:
-    """What every level keeps for the dynamics: driven regions and history nodes (stages/model.py keep_nodes)."""
+    """What every level keeps for the dynamics: driven regions and history nodes (stages/model.py keep_nodes).
+    The initial fields are checked here (by `check` and the run alike) but not kept: a coarse model
+    starts from its own coordinates of them (dynamics/study.py initial_error)."""
+    free = np.setdiff1d(np.arange(model.dof * model.body.n_nodes), constrained_dofs(scene, model))
+    initial_state(scene, model, free)
     return [nodes for *_, nodes in drivers(scene, model)] + [history_nodes(scene, model)]
 
 
@@ -70,12 +129,10 @@ def level0_system(scene, model, K0, mass0: np.ndarray):
 
     dof = model.dof
     K0 = sp.csr_matrix(K0)
-    fixed = model.problem.constraints(LEVEL0)[0] if model.problem.conditions else np.zeros(0, int)
     driven = drivers(scene, model)
-    prescribed = [(dof * nodes[:, None] + np.arange(dof)).ravel() for kind, _, _, nodes in driven
-                  if kind == "prescribed"]
-    constrained = np.unique(np.concatenate([fixed] + prescribed)).astype(int)
-    system, free = free_system(K0, np.repeat(mass0, dof), constrained)
+    system, free = free_system(K0, np.repeat(mass0, dof), constrained_dofs(scene, model))
+    if not driven:   # initial fields only: a free vibration
+        return system, free, ld.no_load(system.n)
     columns, functions = [], []
     for kind, _, entry, nodes in driven:
         shape = np.zeros((model.body.n_nodes, dof))
