@@ -65,6 +65,7 @@ class Level0:
         self.K = bondset.stiffness()
         self.factorizations = 0
         self.mechanism_pins = 0
+        self.pins = []          # the mechanisms' pins found so far (Displacement conditions at zero)
 
     def update(self, change: BondChange) -> None:
         self.K = self.bondset.stiffness()
@@ -83,6 +84,12 @@ class Level0:
         return solve(self.level(labels), problem, self.comm)
 
     def solve(self, problem, labels):
+        """The problem with every mechanism pin found so far, and new pins when the solve meets a new
+        mechanism. Pins are kept: a null vector of K_ff stays one when more bonds break (K only
+        decreases: z^T K' z <= z^T K z = 0), so pins that once removed it still do, and a run meets
+        each mechanism once instead of at every solve after it appears."""
+        if self.pins:
+            problem = dataclasses.replace(problem, conditions=list(problem.conditions) + self.pins)
         for attempt in range(3):
             try:
                 return self._solve(problem, labels)
@@ -92,8 +99,9 @@ class Level0:
                     raise
                 self.mechanism_pins += len(dofs)
                 dof = self.bondset.dof
-                extra = [pin(f"_linkage_{attempt}_{a}", dofs[dofs % dof == a] // dof, a, dof)
+                extra = [pin(f"_linkage_{len(self.pins)}_{a}", dofs[dofs % dof == a] // dof, a, dof)
                          for a in range(dof) if np.any(dofs % dof == a)]
+                self.pins = self.pins + extra
                 problem = dataclasses.replace(problem, conditions=list(problem.conditions) + extra)
 
     def mechanisms(self, problem) -> np.ndarray:
