@@ -136,6 +136,35 @@ def test_a_sparse_level_runs_like_its_densified_operator(PETSc):
         assert scale > 0 and np.abs(ha.observed - hb.observed).max() <= 1e-12 * scale, a.name
 
 
+def test_a_split_without_static_modes_gives_guyan_lumped_and_lumped_static_exactly(PETSc):
+    """Without the dense T (static_modes=False: T applied by MUMPS solves with K_ff), the lumped
+    condensed mass, the load's projection and the trajectories of Guyan lumped and lumped static equal
+    those of the split with T to 1e-12, on a sparse level and an exact one; the consistent mass, which
+    needs T, is refused with the reason; the stage asks for T only where a level's models need it."""
+    for method, levels, n in (("localized", 2, 321), ("exact", 2, 161)):
+        hierarchy, system, free, load = chain(method, levels=levels, n=n)
+        with_T, without = (kr.level_split(hierarchy, 2, system, free, static_modes=t) for t in (True, False))
+        assert without.T is None and with_T.T is not None
+        x = np.random.default_rng(0).standard_normal(with_T.n_c)
+        assert np.allclose(without.static_modes(x), with_T.T @ x, rtol=0, atol=1e-12 * np.abs(with_T.T @ x).max())
+        mass = [ap.condensed_mass(s, "lumped") for s in (with_T, without)]
+        assert np.abs(mass[0] - mass[1]).max() <= 1e-12 * mass[0].max()
+        dt = 0.4 * system.critical_step()
+        masses = hierarchy.nodal_mass(2)[np.isin(hierarchy[2].nodes, free)]
+        for build in (lambda s: ap.guyan(s, mass="lumped"), lambda s: ap.lumped_static(s, masses)):
+            a, b = build(without), build(with_T)
+            ha = it.CentralDifference(dt).run(a.system, a.load(load), 600)
+            hb = it.CentralDifference(dt).run(b.system, b.load(load), 600)
+            scale = np.abs(hb.observed).max()
+            assert scale > 0 and np.abs(ha.observed - hb.observed).max() <= 1e-12 * scale, (method, a.name)
+        with pytest.raises(pc.InputError, match="needs the static modes T"):
+            ap.guyan(without)
+    spec = lambda name, mass=None: {"approximation": name, "levels": [1], "options": {"mass": mass} if mass else {}}  # noqa: E731
+    assert not ap.level_needs_static_modes([spec("guyan", "lumped"), spec("lumped_static")], 1)
+    assert ap.level_needs_static_modes([spec("guyan", "lumped"), spec("guyan")], 1)
+    assert not ap.level_needs_static_modes([spec("craig_bampton")], 2)
+
+
 def test_k_slepc_modes_match_dense_eigh(exact_chain):
     hierarchy, system, free, load = exact_chain
     s = kr.level_split(hierarchy, 1, system, free)

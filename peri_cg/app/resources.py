@@ -266,6 +266,8 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
     """Level 0 run 7 times (3 timed for the reference, 3 timed and 1 with energies for its row), each
     coarse model 4 times and its free-vibration check; the histories every series keeps (every step
     of its observed DOFs: all of level 0's, the retained ones of a level), the file outputs."""
+    from peri_cg.dynamics.approximations import level_needs_static_modes
+
     settings, dof = plan.dynamics, model.dof
     steps, field = dynamics_steps(plan, model, K0)
     n0 = model.body.n_nodes * dof
@@ -278,8 +280,10 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
         n_c = sizes[m] * dof
         n_f = max(n0 - n_c, 0)
         # the level's static modes T = -K_ff^-1 K_fc (kernels.split: SuperLU, one sparse solve of fill
-        # about 8 per coarse DOF; 89 s measured for the 40k-DOF plate pair's level 3, 646 columns)
-        seconds += n_c * 4.0 * 8.0 * nonzeros0 / SPARSE_RATE
+        # about 8 per coarse DOF; 89 s measured for the 40k-DOF plate pair's level 3, 646 columns), or
+        # without T (only Guyan lumped and lumped static on the level) a factorization and 3 solves
+        dense_T = level_needs_static_modes(settings["models"], m)
+        seconds += (n_c if dense_T else 3 + 10) * 4.0 * 8.0 * nonzeros0 / SPARSE_RATE
         if any(spec["approximation"] in FLOATING_AUX for spec in settings["models"] if m in spec["levels"]):
             seconds += 10.0 * n_f**3 / DENSE_RATE  # the floating block's modes, once per level
         for spec in (spec for spec in settings["models"] if m in spec["levels"]):
@@ -290,7 +294,8 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
             per_step = STEP_SECONDS + 4.0 * n_s * n_s / DENSE_RATE
             seconds += (4 * steps + passive) * per_step + steps * ENERGY_STEP_SECONDS + 8.0 * n_s**3 / DENSE_RATE
             held += history(n_c)
-            model_bytes = 3 * 8.0 * n_s * n_s + 8.0 * n_c * n_f + (3 * 8.0 * n_f * n_f if name in FLOATING_AUX else 0.0)
+            model_bytes = (3 * 8.0 * n_s * n_s + (8.0 * n_c * n_f if dense_T else 12.0 * 8.0 * nonzeros0)
+                           + (3 * 8.0 * n_f * n_f if name in FLOATING_AUX else 0.0))
             if model_bytes > largest:
                 largest, biggest = model_bytes, (spec["index"], name, m)
             series += 1

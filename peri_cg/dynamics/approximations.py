@@ -102,6 +102,20 @@ def lumped_static(s: kr.Split, parameter: np.ndarray, **_) -> Coarse:
 GUYAN_MASSES = ("consistent", "lumped")
 
 
+def needs_static_modes(name: str, mass: str | None = None) -> bool:
+    """Whether approximation `name` needs the dense static modes T (n_f x n_c) of its split: all but
+    lumped static and Guyan with the lumped condensed mass, which apply T to a few vectors (solves
+    with K_ff: kernels.split(static_modes=False))."""
+    return not (name == "lumped_static" or (name == "guyan" and mass == "lumped"))
+
+
+def level_needs_static_modes(models: list[dict], m: int) -> bool:
+    """Whether a model of level m (a scene's [[dynamics.model]] entries: approximation, levels,
+    options) needs the dense T; else the level's split applies T by solves."""
+    return any(needs_static_modes(spec["approximation"], spec.get("options", {}).get("mass"))
+               for spec in models if m in spec["levels"])
+
+
 def condensed_mass(s: kr.Split, mass: str = "consistent") -> np.ndarray:
     """The condensed (Guyan) mass on the retained DOFs: S^T M S = M_c + T^T M_f T ("consistent", dense)
     or its row sums M_c + T^T M_f T 1 ("lumped", a vector: every product of a step stays sparse)."""
@@ -109,7 +123,7 @@ def condensed_mass(s: kr.Split, mass: str = "consistent") -> np.ndarray:
         return s.galerkin_mass()
     if mass != "lumped":
         raise InputError(f"Guyan mass {mass!r}: use one of {list(GUYAN_MASSES)}", field="dynamics.model.mass")
-    rows = s.M_c + s.T.T @ (s.M_f * s.T.sum(axis=1))
+    rows = s.M_c + s.static_modes_transpose(s.M_f * s.static_modes(np.ones(s.n_c)))
     if not np.all(rows > 0):
         raise InputError(f"{s.label}: the row-sum (lumped) Guyan mass has {int(np.sum(rows <= 0))} non-positive "
                          f"entries (min {rows.min():.3g}): the static modes T do not reproduce constants here; "
@@ -125,7 +139,7 @@ def guyan(s: kr.Split, parameter="-", mass: str = "consistent", **_) -> Coarse:
         system = LinearSystem(M, s.static, label=f"{s.label} guyan (lumped mass)")
         # what a step holds, as for the consistent one (ModalModel.memory_bytes): K^m and the mass; T is
         # the level's split's (shared by its models), used once to project the load's pattern
-        return Coarse("guyan lumped", parameter, system, lambda x: x[s.coarse] + s.T.T @ x[s.floating], 0,
+        return Coarse("guyan lumped", parameter, system, lambda x: x[s.coarse] + s.static_modes_transpose(x[s.floating]), 0,
                       kr.nbytes(s.static) + M.nbytes, kept(s), s.static_lift)
     condensed_mass(s, mass)      # names an unknown kind
     n_f = len(s.floating)

@@ -43,6 +43,7 @@ K^m (`Split.static`) is dense, or scipy CSR for a sparse level (`level_split`); 
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable
 
 import numpy as np
 import scipy.linalg as la
@@ -65,8 +66,9 @@ class Split:
     K_cf: np.ndarray
     K_ff: object
     static: np.ndarray          # K^m
-    T: np.ndarray               # -K_ff^-1 K_fc
+    T: np.ndarray | None        # -K_ff^-1 K_fc (dense n_f x n_c), or None: applied by solves (`solve_ff`)
     label: str
+    solve_ff: Callable | None = None   # K_ff^-1 applied to a vector (a split without T)
 
     @property
     def M_c(self) -> np.ndarray:
@@ -80,8 +82,19 @@ class Split:
     def n_c(self) -> int:
         return len(self.coarse)
 
+    def static_modes(self, x: np.ndarray) -> np.ndarray:
+        """T x: the floating DOFs' static response to the kept displacement x (a solve without T)."""
+        return self.T @ x if self.T is not None else -self.solve_ff(self.K_cf.T @ x)
+
+    def static_modes_transpose(self, y: np.ndarray) -> np.ndarray:
+        """T^T y: a floating force y carried to the kept DOFs (K_ff is symmetric)."""
+        return self.T.T @ y if self.T is not None else -(self.K_cf @ self.solve_ff(y))
+
     def galerkin_mass(self) -> np.ndarray:
         """S^T M S = M_c + T^T M_f T (S = [I; T]): the Guyan mass."""
+        if self.T is None:
+            raise InputError(f"{self.label}: the consistent condensed mass needs the static modes T; build the "
+                             f"split with static_modes=True")
         return np.diag(self.M_c) + self.T.T @ (self.M_f[:, None] * self.T)
 
     def restrict(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -97,20 +110,30 @@ class Split:
         """The fine state of a model whose first n_c coordinates are u_c, the floating DOFs at their
         static equilibrium T u_c (the rest of y, a memory's or nothing, ignored)."""
         u_c = y[:self.n_c]
-        return self.assemble(u_c, self.T @ u_c)
+        return self.assemble(u_c, self.static_modes(u_c))
 
 
-def split(system: LinearSystem, coarse, static: np.ndarray | None = None, label: str = "coarse") -> Split:
+def split(system: LinearSystem, coarse, static: np.ndarray | None = None, label: str = "coarse",
+          static_modes: bool = True) -> Split:
     """Split `system` (lumped M) into the kept DOFs `coarse` and the rest. `static`: K^m as the static
-    hierarchy built it (its block on these DOFs); computed as the Schur complement when None."""
+    hierarchy built it (its block on these DOFs); computed as the Schur complement when None.
+    `static_modes=False` (with `static` given): no dense T; K_cc and K_cf stay sparse and T is applied
+    by solves with one MUMPS factorization of K_ff (`Split.static_modes`): what Guyan with the lumped
+    condensed mass and lumped static need (approximations.needs_static_modes), n_f n_c numbers fewer."""
     if not system.lumped:
         raise InputError("time-nonlocal coarse models need a lumped mass (M_cf = 0); "
                          "a consistent mass couples kept and floating accelerations")
     coarse = np.asarray(coarse, dtype=int)
     floating = np.setdiff1d(np.arange(system.n), coarse)
     K = sp.csr_matrix(system.K)
-    K_cc, K_cf = K[coarse][:, coarse].toarray(), K[coarse][:, floating].toarray()
     K_ff = K[floating][:, floating]
+    if not static_modes and static is not None:
+        from peri_cg.linalg.factor import MumpsFactor
+
+        factor = MumpsFactor(K_ff, prefix="dynamics_split_")
+        return Split(system, coarse, floating, K[coarse][:, coarse].tocsr(), K[coarse][:, floating].tocsr(), K_ff,
+                     static, None, label, factor.solve)
+    K_cc, K_cf = K[coarse][:, coarse].toarray(), K[coarse][:, floating].toarray()
     T = -np.asarray(sp.linalg.splu(sp.csc_matrix(K_ff)).solve(K_cf.T.copy()))
     if static is None:
         K_m = K_cc + K_cf @ T
@@ -125,13 +148,14 @@ def nbytes(A) -> int:
     return stored_bytes(A)
 
 
-def level_split(hierarchy, m: int, system: LinearSystem, free: np.ndarray, densify: bool = False) -> Split:
+def level_split(hierarchy, m: int, system: LinearSystem, free: np.ndarray, densify: bool = False,
+                static_modes: bool = True) -> Split:
     """The split of level 0's `system` (its `free` DOFs of level 0) kept by level m of a static
     `hierarchy`; its static part is the level's operator K^m, kept sparse (scipy CSR) when the level
     stores it sparse (localized, probed or any sparse operator: the models step with sparse products)
     unless `densify` or its CSR storage exceeds half the dense one (fill above 1/3: a dense product is
     faster there). The constrained level-0 nodes must be retained on level m (pass them in
-    coarsen's `keep`)."""
+    coarsen's `keep`). `static_modes=False`: T applied by solves, not formed (`split`)."""
     level = hierarchy[m]
     retained = level.dofs()
     level0_dofs = (level.dof * level.nodes[:, None] + np.arange(level.dof)).ravel()
@@ -148,7 +172,7 @@ def level_split(hierarchy, m: int, system: LinearSystem, free: np.ndarray, densi
             static = dense(static)
     else:
         static = operator.dense_block(rows, rows)
-    return split(system, positions[is_free], static, label=f"level {m}")
+    return split(system, positions[is_free], static, label=f"level {m}", static_modes=static_modes)
 
 
 def modes(s: Split, k: int | None = None, method: str | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -203,6 +203,7 @@ def zero_response(context: Context, free: np.ndarray, times: np.ndarray) -> str:
 
 
 def run_dynamics(context: Context) -> None:
+    from peri_cg.dynamics import approximations as ap
     from peri_cg.dynamics import cutoff, integrators
     from peri_cg.dynamics import kernels as kr
     from peri_cg.dynamics.integrators import History
@@ -229,7 +230,8 @@ def run_dynamics(context: Context) -> None:
     spectra: dict = {}
     cases = []  # which case each level is in: the load's spectrum against the level's cut-off (issue 22)
     for m in sorted({m for spec in settings["models"] for m in spec["levels"]}):
-        s = kr.level_split(hierarchy, m, system, free)
+        dense_T = ap.level_needs_static_modes(settings["models"], m)   # else T applied by solves
+        s = kr.level_split(hierarchy, m, system, free, static_modes=dense_T)
         if integrator.order == 2 and np.any(reference.observed) and drivers(context.scene, context.model):
             cases.append(cutoff.classify(load.function, reference.times, s, m))
             context.notes.append(f"dynamics, level {m}: {cases[-1].sentence()}")
