@@ -353,12 +353,18 @@ BAD = [
      "boundary: level 0: piece 1 of the body"),
 ], ids=lambda v: v if isinstance(v, str) else "")
 def test_bad_damage_input_is_one_line_the_same_for_check_and_run(tmp_path, scene, message):
+    refused_alike(tmp_path, scene, message, ("give", "use", "add", "e.g.", "not allowed", "is not one of", "prescribe"))
+
+
+def refused_alike(tmp_path, scene, message: str, fixes) -> None:
+    """`check` and `run` of `scene` both exit 2 with the same one error line, holding `message` and a
+    word of `fixes` (it names the fix), and the run writes no report."""
     results = [run_scene(tmp_path / command, scene, command) for command in ("check", "run")
                if (tmp_path / command).mkdir() is None]
     for code, err in results:
         lines = [line for line in err.splitlines() if line.startswith("peri-cg: error:")]
-        assert code == 2 and len(lines) == 1 and message in lines[0], err
-        assert any(word in lines[0] for word in ("give", "use", "add", "e.g.", "not allowed", "is not one of", "prescribe"))  # names the fix
+        assert code == 2 and len(lines) == 1 and message in lines[0] and "Traceback" not in err, err
+        assert any(word in lines[0] for word in fixes), lines[0]  # names the fix
     same = [err.splitlines()[-1].split("scene.toml: ", 1)[1] for _, err in results]
     assert same[0] == same[1]
     assert not (tmp_path / "run" / "out" / "report.json").exists()

@@ -17,7 +17,7 @@ from test_scenes import base_scene, level3_scene, levels, run_inprocess, stages
 pytestmark = [pytest.mark.petsc, pytest.mark.usefixtures("PETSc")]
 
 ORDER = ["model", "assemble", "coarsen", "solve level 0", "solve level 1", "solve level 2", "solve level 3",
-         "invariance", "dynamics", "damage", "stability", "error_vs_runtime", "refine", "micromodulus_figure", "displacement_figure", "vtu", "hierarchy_file",
+         "invariance", "dynamics", "damage", "nonlinear", "stability", "error_vs_runtime", "refine", "micromodulus_figure", "displacement_figure", "vtu", "hierarchy_file",
          "report"]
 
 

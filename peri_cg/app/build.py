@@ -303,9 +303,10 @@ def _cracks(scene: Scene, body: Body) -> list:
 
 def _solves_statics(scene: Scene) -> bool:
     """Does the scene ask for a static solve (app/plan.py's rule: solve_levels, or invariance; or a
-    [damage] run, whose first increment is one)?"""
+    [damage] run, whose first increment is one; or a [nonlinear] one, whose first iteration is one)?"""
     outputs = scene.section("outputs")
-    return bool(outputs.get("solve_levels")) or bool(outputs.get("invariance", False)) or "damage" in scene.data
+    return (bool(outputs.get("solve_levels")) or bool(outputs.get("invariance", False)) or "damage" in scene.data
+            or "nonlinear" in scene.data)
 
 
 def build(scene: Scene, bonds: bool = True) -> Model:

@@ -74,6 +74,7 @@ class Plan:
     route_note: str = ""                # why a run on several ranks takes the replicated route
     coarsening: CoarseningSpec | None = None  # the parsed [coarsening] table (`coarsening_spec`)
     damage: dict | None = None          # the [damage] settings (app/stages/damage.py read)
+    nonlinear: dict | None = None       # the [nonlinear] settings (app/stages/nonlinear.py read)
 
     @property
     def steps(self) -> list:
@@ -148,6 +149,9 @@ def make_plan(scene: Scene, out_dir: str | None = None, force_invariance: bool =
     from peri_cg.app.stages.damage import read as read_damage
 
     plan.damage = read_damage(scene)
+    from peri_cg.app.stages.nonlinear import read as read_nonlinear
+
+    plan.nonlinear = read_nonlinear(scene)
     plan.route, plan.route_note = route(scene, plan, ranks)
     return plan
 
@@ -205,7 +209,8 @@ def blockers(scene: Scene, plan: Plan) -> list[str]:
                    f"with method {' or '.join(repr(name) for name in distributed)})")
     replicated_only = {"outputs.error_vs_runtime": plan.error_vs_runtime,
                        "outputs.hierarchy_file": plan.hierarchy_file,
-                       "[dynamics]": plan.dynamics is not None, "[damage]": plan.damage is not None}
+                       "[dynamics]": plan.dynamics is not None, "[damage]": plan.damage is not None,
+                       "[nonlinear]": plan.nonlinear is not None}
     for field, wanted in replicated_only.items():
         if wanted:
             out.append(f"{field} runs on the replicated route only")

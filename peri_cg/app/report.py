@@ -39,6 +39,7 @@ def collect(context) -> dict:
         "recommendation": context.recommendation,
         "dynamics": context.dynamics,
         "damage": context.damage,
+        "nonlinear": context.nonlinear,
         "coarsening": hierarchy.method.describe(),
         "counts": dict(hierarchy.counts),
         "warnings": list(context.warnings) + [w for w in getattr(model, "deprecated", ()) if w not in context.warnings],
@@ -165,7 +166,7 @@ def invariance_summary(levels: list[dict], plan) -> dict | None:
 def markdown(report: dict) -> str:
     """report.md: error against run time, level by level, then the stages."""
     sections = (heading, levels_table, costs_table, end_forces, invariance, refinement, stability, error_vs_runtime,
-                dynamics, damage, warning_items, stages)
+                dynamics, damage, nonlinear, warning_items, stages)
     return "\n".join(line for section in sections for line in section(report)) + "\n"
 
 
@@ -308,6 +309,12 @@ def damage(report: dict) -> list[str]:
     from peri_cg.app.stages.damage import markdown as damage_markdown
 
     return damage_markdown(report)
+
+
+def nonlinear(report: dict) -> list[str]:
+    from peri_cg.app.stages.nonlinear import markdown as nonlinear_markdown
+
+    return nonlinear_markdown(report)
 
 
 def dynamics(report: dict) -> list[str]:

@@ -110,6 +110,10 @@ SCHEMA: dict[str, Any] = {
                 "unbreakable": (list, False, None), "solver": (str, False, ("level0", "low_rank", "coarse")),
                 "level": (int, False, None), "fraction": (NUM, False, None), "radius": (NUM, False, None),
                 "keep": (list, False, None)}, False),
+    # The geometrically nonlinear Newton solve, at level 0 and on re-coarsened tangents (app/stages/nonlinear.py
+    # read checks the values; docs/nonlinear.md).
+    "nonlinear": ({"steps": (int, False, None), "tolerance": (NUM, False, None), "max_iterations": (int, False, None),
+                   "line_search": (bool, False, None), "levels": (list, False, None)}, False),
 }
 
 

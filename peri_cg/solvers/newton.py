@@ -64,6 +64,7 @@ class NewtonResult:
     residuals: list[float]               # per converged step: the final relative residual
     complete: bool                       # every step converged within max_iterations
     levels: int = 0
+    displacements: list[np.ndarray] = dataclasses.field(default_factory=list)  # (N, dof) per converged step
 
     def iterations_of(self, step: int) -> list[Iteration]:
         return [it for it in self.iterations if it.step == step]
@@ -171,6 +172,7 @@ def newton(body, bonds, materials, problem: Problem, steps: int = 5, tolerance: 
         result.u, result.load_factors, result.forces = u.reshape(n, d).copy(), result.load_factors + [load_factor], \
             result.forces + [forces]
         result.residuals.append(float(relative))
+        result.displacements.append(result.u)
     return result
 
 

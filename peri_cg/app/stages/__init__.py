@@ -12,6 +12,7 @@ and app/pipeline.py for the runner. A new capability is a stage module and one l
     invariance           every solved level against level 0 (a warning when it misses the tolerance)
     dynamics             level 0 and the [[dynamics.model]] coarse models in time ([dynamics]; never otherwise)
     damage               a quasi-static crack at level 0 ([damage]; never otherwise)
+    nonlinear            the geometrically nonlinear Newton solve, level 0 and re-coarsened ([nonlinear]; never otherwise)
     stability            SLEPc spectra of every level (outputs.stability; never otherwise)
     error_vs_runtime     every method and knob on the scene's problem against level 0 (outputs.error_vs_runtime)
     refine               rows of the solution operator for outputs.refine.region (explicit S)
@@ -23,7 +24,8 @@ and app/pipeline.py for the runner. A new capability is a stage module and one l
 """
 from __future__ import annotations
 
-from peri_cg.app.stages import damage, dynamics, figures, files, model, refine, report, solve, stability, study
+from peri_cg.app.stages import (damage, dynamics, figures, files, model, nonlinear, refine, report, solve, stability,
+                                 study)
 from peri_cg.app.stages.base import NOT_REQUESTED, Context, Remap, Stage, StageRecord, Step, remapped, steps_of
 
 REGISTRY: tuple[Stage, ...] = (
@@ -34,6 +36,7 @@ REGISTRY: tuple[Stage, ...] = (
     solve.INVARIANCE,
     dynamics.DYNAMICS,
     damage.DAMAGE,
+    nonlinear.NONLINEAR,
     stability.STABILITY,
     study.ERROR_VS_RUNTIME,
     refine.REFINE,

@@ -163,6 +163,7 @@ class Context:
     recommendation: list | None = None
     dynamics: dict | None = None
     damage: dict | None = None  # the damage stage's record (report.json "damage", app/stages/damage.py)
+    nonlinear: dict | None = None  # the nonlinear stage's record (report.json "nonlinear", app/stages/nonlinear.py)
     warnings: list = dataclasses.field(default_factory=list)
     notes: list = dataclasses.field(default_factory=list)  # statements that need no action (report "notes")
     files: list = dataclasses.field(default_factory=list)

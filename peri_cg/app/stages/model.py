@@ -68,8 +68,10 @@ def level_sizes(scene, plan, model: Model, labels: np.ndarray | None = None) -> 
                                plan.coarsening.floating)
     from peri_cg.app.stages.damage import check_level  # [damage] solver = "coarse": its level vs the body
     from peri_cg.app.stages.dynamics_checks import check_counts  # [dynamics] counts vs floating blocks
+    from peri_cg.app.stages import nonlinear
 
     check_level(scene, plan, model, labels)
+    nonlinear.check_level(scene, plan, model, labels)  # [nonlinear] levels vs the body
 
     return check_counts(scene, plan, model, [len(nodes) for nodes, _ in selected])
 
