@@ -17,6 +17,7 @@ import math
 
 from peri_cg.app.file_estimates import (CSV_VALUE_SECONDS, DYNAMICS_FIGURE_SECONDS, FIGURE_SECONDS, VTU_SECONDS,
                                        output_estimates)
+from peri_cg.app.newton_estimate import nonlinear_estimate
 from peri_cg.errors import InputError
 
 # Sustained rate of the dense and sparse kernels (MUMPS, LAPACK) the estimates' flops run at,
@@ -106,6 +107,9 @@ def estimates(plan, model, sizes: list[int], method, n_bonds: int | None = None,
         rows.append(dynamics_estimate(plan, model, sizes, nonzeros0, K0))
     if plan.damage is not None:
         rows.append(damage_estimate(plan.damage, rows[1], solve_cost(method, n0, nonzeros0, n0, dim, 0), n_nodes))
+    if plan.nonlinear is not None:
+        rows.append(nonlinear_estimate(plan.nonlinear, rows[1], solve_cost(method, n0, nonzeros0, n0, dim, 0),
+                                       FLOPS_PER_SECOND, n0, dim))
     if plan.stability:
         rows.append(stability_estimate(method, n0, nonzeros0, [s * dof for s in sizes], dim))
     if plan.error_vs_runtime:
