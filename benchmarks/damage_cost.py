@@ -5,7 +5,7 @@ factorization of the intact K_ff, a solve per damaged DOF) and the exact coarse-
 notch's line from the start, i.e. knowing where the crack will run), on a notched 2D plate pulled at its right edge.
 
     .venv/bin/python benchmarks/damage_cost.py [--nodes NY ...] [--levels M] [--fraction F] [--radius R]
-                                               [--increments N] [--skip-level0] [--json FILE]
+                                               [--increments N] [--skip-level0] [--kinds K ...] [--json FILE]
 
 The plate is 2 x 1 with NY nodes across (2 NY along; 4 NY^2 DOFs), horizon 3.015 h, E = 1 GPa,
 s0 = 1e-3, clamped on its left 2.5 h, pulled by 2e-3 on its right 2.5 h over N increments (rule
@@ -91,11 +91,15 @@ def main():
     parser.add_argument("--level0-sample", action="store_true",
                         help="with --skip-level0: time one level-0 change (reassembly + factored solve) on the plate, "
                              "whose product with the solves of the run is a lower bound of the refactorizing run")
+    parser.add_argument("--kinds", nargs="+", choices=("level0", "lowrank", "coarse"),
+                        help="the runs, in this order (default: level0 unless --skip-level0, lowrank, coarse); the "
+                             "first is the reference of the others' crack")
     parser.add_argument("--json")
     args = parser.parse_args()
     comm = PETSc.COMM_SELF
     rows = []
-    kinds = (["level0"] if not args.skip_level0 else []) + ["lowrank", "coarse"] + (["coarse+band"] if args.band else [])
+    kinds = args.kinds or (["level0"] if not args.skip_level0 else []) + ["lowrank", "coarse"]
+    kinds = list(kinds) + (["coarse+band"] if args.band else [])
     for ny in args.nodes:
         reference = None
         for kind in kinds:

@@ -270,7 +270,7 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
     """Level 0 run 7 times (3 timed for the reference, 3 timed and 1 with energies for its row), each
     coarse model 4 times and its free-vibration check; the histories every series keeps (every step
     of its observed DOFs: all of level 0's, the retained ones of a level), the file outputs."""
-    from peri_cg.dynamics.approximations import level_needs_static_modes
+    from peri_cg.dynamics.approximations import level_needs_static_modes, needs_static_modes
 
     settings, dof = plan.dynamics, model.dof
     steps, field = dynamics_steps(plan, model, K0)
@@ -295,10 +295,12 @@ def dynamics_estimate(plan, model, sizes: list[int], nonzeros0: float, K0=None) 
             knob = spec["parameter"] if isinstance(spec["parameter"], (int, float)) else 0
             aux = n_f if name in FLOATING_AUX else (int(knob) if name in ("craig_bampton", "block_krylov") else 0)
             n_s = n_c + min(aux, n_f)
-            per_step = STEP_SECONDS + 4.0 * n_s * n_s / DENSE_RATE
-            seconds += (4 * steps + passive) * per_step + steps * ENERGY_STEP_SECONDS + 8.0 * n_s**3 / DENSE_RATE
+            lumped = not needs_static_modes(name, spec["options"].get("mass"))   # a diagonal mass: one product
+            per_step = STEP_SECONDS + (2.0 if lumped else 4.0) * n_s * n_s / DENSE_RATE
+            seconds += ((4 * steps + passive) * per_step + steps * ENERGY_STEP_SECONDS
+                        + (0.0 if lumped else 8.0 * n_s**3 / DENSE_RATE))
             held += history(n_c)
-            model_bytes = (3 * 8.0 * n_s * n_s + (8.0 * n_c * n_f if dense_T else 12.0 * 8.0 * nonzeros0)
+            model_bytes = ((1 if lumped else 3) * 8.0 * n_s * n_s + (8.0 * n_c * n_f if dense_T else 12.0 * 8.0 * nonzeros0)
                            + (3 * 8.0 * n_f * n_f if name in FLOATING_AUX else 0.0))
             if model_bytes > largest:
                 largest, biggest = model_bytes, (spec["index"], name, m)

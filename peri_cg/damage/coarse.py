@@ -94,7 +94,7 @@ class CoarseExact(LowRank):
         self.kept = np.zeros(body.n_nodes, dtype=bool)
         self.kept[c // dof] = True
         self.tree = scipy.spatial.cKDTree(body.points)
-        self.V = np.zeros((len(a), 0))   # (K_0^-1)[a, D]
+        self.pending = np.zeros(body.n_nodes, dtype=bool)   # the certificate's nodes, grown with the next growth
         self.certificate = {"largest_outside": 0.0, "moved_in": 0, "jumped": 0, "checks": 0}
         self.counts.update({"coarse_dofs": len(c), "level0_dofs": self.n, "grown": 0})
         self.times["setup"] = time.perf_counter() - t0
@@ -103,7 +103,8 @@ class CoarseExact(LowRank):
     def grow(self, nodes: np.ndarray) -> None:
         """Move these level-0 nodes into the kept region (their floating DOFs join G): |G| solves with X."""
         dof = self.bondset.dof
-        nodes = np.unique(np.asarray(nodes, dtype=np.int64))
+        nodes = np.union1d(np.asarray(nodes, dtype=np.int64), np.flatnonzero(self.pending))
+        self.pending[nodes] = False
         nodes = nodes[~self.kept[nodes]]
         if not len(nodes):
             return
@@ -149,14 +150,13 @@ class CoarseExact(LowRank):
         if ina.any():
             Vn[:, ina] = self._M(unit_columns(len(self.a), self.apos[new[ina]]))
         if (~ina).any():
-            Vn[:, ~ina] = -self._M(self.R[self.ia][:, self.gpos[new[~ina]]])
-        self.V = np.hstack([self.V, Vn])
+            Vn[:, ~ina] = -self._M(self.R[np.ix_(self.ia, self.gpos[new[~ina]])])
         D = self.D
         rows_a = self.apos[D] >= 0
         out = np.empty((len(D), len(new)))
         out[rows_a] = Vn[self.apos[D[rows_a]]]
         jg = self.gpos[D[~rows_a]]
-        out[~rows_a] = -self.R[self.ia][:, jg].T @ Vn
+        out[~rows_a] = -self.R[np.ix_(self.ia, jg)].T @ Vn
         gn = self.gpos[new]
         is_g = gn >= 0
         if is_g.any():
@@ -194,7 +194,7 @@ class CoarseExact(LowRank):
         w_f = np.zeros(len(self.f))
         if (~on_a).any():
             jg = self.gpos[D[~on_a]]
-            r_a -= self.R[self.ia][:, jg] @ w[~on_a]
+            r_a -= self.R[np.ix_(self.ia, jg)] @ w[~on_a]
             np.add.at(w_f, self.fpos[D[~on_a]], w[~on_a])
         u_c = self._coarse(r_a, g)
         u = np.empty(self.n)
@@ -205,9 +205,12 @@ class CoarseExact(LowRank):
     # --- the certificate ----------------------------------------------------------------------------
     def certify(self, u):
         """Bounds on the stretch of every intact bond with a floating end; those reaching fraction s0
-        bring their ends into the kept region now, before the next solve."""
+        bring their ends into the kept region before the next solve: with the next change's growth (one
+        pass through K_ff's factor for both: a block solve costs about one pass whatever its columns),
+        or alone when the next solve comes first (`_solve`)."""
         pairs = self.bondset.bonds.pairs
-        outside = self.bondset.intact & ~(self.kept[pairs[:, 0]] & self.kept[pairs[:, 1]])
+        region = self.kept | self.pending
+        outside = self.bondset.intact & ~(region[pairs[:, 0]] & region[pairs[:, 1]])
         self.certificate["checks"] += 1
         if not outside.any():
             return
@@ -217,8 +220,13 @@ class CoarseExact(LowRank):
         self.certificate["largest_outside"] = max(self.certificate["largest_outside"], float(ratio.max()))
         self.certificate["jumped"] += int(np.count_nonzero(s > self.s0[outside]))
         hot = np.flatnonzero(outside)[ratio >= self.fraction]
-        if len(hot):
-            t0 = time.perf_counter()
+        if len(hot):   # moved in with the next growth (the change's), at the latest before the next solve
             self.certificate["moved_in"] += len(hot)
-            self.grow(np.unique(pairs[hot].ravel()))
+            self.pending[pairs[hot].ravel()] = True
+
+    def _solve(self, problem, labels):
+        if self.pending.any():   # the certificate's nodes not grown with a change since
+            t0 = time.perf_counter()
+            self.grow(np.zeros(0, dtype=np.int64))
             self.times["columns"] += time.perf_counter() - t0
+        return super()._solve(problem, labels)
