@@ -1,7 +1,7 @@
 """Where coarse dynamics pays and where it cannot (issue 22 item 5): the scene pair plate_pulse_smooth /
 plate_pulse_sharp.
 
-    .venv/bin/python benchmarks/dynamics_scene_pair.py [--out DIR] [--level2] [--no-run] [--no-write] [PETSc options]
+    .venv/bin/python benchmarks/dynamics_scene_pair.py [--out DIR] [--level2] [--large] [--no-run] [--no-write] [PETSc options]
 
 Runs `peri-cg run` on data/scenes/plate_pulse_smooth.toml and data/scenes/plate_pulse_sharp.toml (the
 same cracked 2D plate, 141 x 141 nodes, 39,762 DOFs, exact method, 3 levels; a smooth and a sharp
@@ -14,8 +14,11 @@ hierarchy, without the dynamics stage). Writes the figure DIR/dynamics_scene_pai
 long window against cost per simulated time, every model and level, both scenes) and the tables to
 docs/dynamics.md between the markers dynamics-scene-pair (unless --no-write). --level2 also runs
 plate_pulse_smooth with its models on level 2 (a copy written to DIR; Craig-Bampton 128 left out), whose
-exact static modes T = -K_ff^-1 K_fc (2,828 columns) take several minutes. --no-run reuses the
-report.json files and run times (DIR/dynamics_scene_pair.json) of an earlier run in DIR.
+exact static modes T = -K_ff^-1 K_fc (2,828 columns) take several minutes. --large also runs
+plate_pulse_smooth_160k (the size of issue 22's targets: 160,178 DOFs, Guyan lumped on levels 2-4, no
+dense T). --no-run reuses the
+report.json files and run times (DIR/dynamics_scene_pair.json) of an earlier run in DIR (and runs
+what it lacks of --large).
 """
 from __future__ import annotations
 
@@ -42,13 +45,20 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "dynamics.md"
 COMMAND = ".venv/bin/python benchmarks/dynamics_scene_pair.py"
 SCENES = ("plate_pulse_smooth", "plate_pulse_sharp")
+LARGE = "plate_pulse_smooth_160k"      # the size issue 22's targets name (--large)
 TARGETS = ((3, 1e-2, 20.0), (2, 1e-3, 5.0))     # (level, error, cost saving) of issue 22
+
+
+def scene_path(name: str) -> pathlib.Path:
+    """A shipped scene (data/scenes), or the large one, a benchmark's input (benchmarks/scenes: its
+    `check` needs about 10 GB, more than a test machine may have)."""
+    return ROOT / ("benchmarks" if name == LARGE else "data") / "scenes" / f"{name}.toml"
 
 
 def run_scene(name: str, out: str) -> float:
     """`peri-cg run` of the shipped scene into out/name; its wall seconds."""
     t0 = time.perf_counter()
-    subprocess.run([str(ROOT / ".venv" / "bin" / "peri-cg"), "run", str(ROOT / "data" / "scenes" / f"{name}.toml"),
+    subprocess.run([str(ROOT / ".venv" / "bin" / "peri-cg"), "run", str(scene_path(name)),
                     "--out", os.path.join(out, name)], check=True, cwd=ROOT)
     return time.perf_counter() - t0
 
@@ -200,7 +210,9 @@ def arguments():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     for flag, what in (("--no-run", "reuse DIR/<scene>/report.json and DIR/dynamics_scene_pair.json"),
                        ("--no-write", "leave docs/dynamics.md"),
-                       ("--level2", "also plate_pulse_smooth with its models on level 2 (about 10 min more)")):
+                       ("--level2", "also plate_pulse_smooth with its models on level 2 (about 10 min more)"),
+                       ("--large", "also plate_pulse_smooth_160k (160,178 DOFs, Guyan lumped on levels 2-4; about "
+                                   "30 min more); with --no-run it runs now if DIR has no run of it")):
         parser.add_argument(flag, action="store_true", help=what)
     parser.add_argument("--out", default="out", help="DIR (default out)")
     return parser.parse_known_args()[0]
@@ -210,12 +222,11 @@ def runs(args) -> dict:
     """{name: (report.json path, wall seconds, load average after it)} of the scenes run now or, with
     --no-run, before (DIR/dynamics_scene_pair.json)."""
     record = pathlib.Path(args.out) / "dynamics_scene_pair.json"
-    if args.no_run:
-        return json.loads(record.read_text())
-    done = {}
-    for name in SCENES:
-        done[name] = (os.path.join(args.out, name, "report.json"), run_scene(name, args.out), os.getloadavg()[0])
-    if args.level2:
+    done = json.loads(record.read_text()) if args.no_run else {}
+    for name in SCENES + ((LARGE,) if args.large else ()):
+        if name not in done:
+            done[name] = (os.path.join(args.out, name, "report.json"), run_scene(name, args.out), os.getloadavg()[0])
+    if args.level2 and not args.no_run:
         t0 = time.perf_counter()
         done["plate_pulse_smooth_level2"] = (level2_variant(args.out), time.perf_counter() - t0, os.getloadavg()[0])
     record.write_text(json.dumps(done, indent=1))
@@ -225,7 +236,7 @@ def runs(args) -> dict:
 def part(name: str, report: dict, seconds: float, load: float) -> str:
     dynamics = report["dynamics"]
     rows = dynamics["rows"]
-    scene_file = ROOT / "data" / "scenes" / f"{name}.toml"
+    scene_file = scene_path(name)
     stage = next((s["seconds"] for s in report["stages"] if s["name"] == "dynamics"), float("nan"))
     head = (f"### {name}\n\n`peri-cg run` {seconds:.0f} s (the dynamics stage {stage:.0f} s; load average "
             f"{load:.1f} after it), {dynamics['free_dofs']} free level-0 DOFs, level 0's dt = {dynamics['dt']:.3g} s "
@@ -255,7 +266,7 @@ def main():
     path = os.path.join(args.out, "dynamics_scene_pair.png")
     figure(figure_rows, path)
     total = sum(seconds for _, seconds, _ in done.values())
-    flags = " --level2" if "plate_pulse_smooth_level2" in done else ""
+    flags = (" --level2" if "plate_pulse_smooth_level2" in done else "") + (" --large" if LARGE in done else "")
     text = (f"Reproduce: `{COMMAND}{flags}` ({total:.0f} s of runs; figure `{path}`: the long-window error against "
             f"the cost per simulated time, every model and level, both scenes). Timings on a shared 2-core machine "
             f"(one BLAS thread), measured {time.strftime('%Y-%m-%d')}; they vary with its load.\n\n" + "\n\n".join(parts))
