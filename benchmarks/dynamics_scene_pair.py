@@ -233,6 +233,14 @@ def runs(args) -> dict:
     return done
 
 
+def blas(report: dict) -> str:
+    """numpy's BLAS in a run's report (the dense products of the coarse models): library, kernel, threads."""
+    for entry in report.get("environment", {}).get("blas", []):
+        if "numpy" in (entry.get("library") or ""):
+            return f"OpenBLAS {entry['version']} {entry['architecture']} kernel, {entry['threads']} threads"
+    return "BLAS not recorded"
+
+
 def part(name: str, report: dict, seconds: float, load: float) -> str:
     dynamics = report["dynamics"]
     rows = dynamics["rows"]
@@ -253,11 +261,12 @@ def part(name: str, report: dict, seconds: float, load: float) -> str:
 def main():
     args = arguments()
     done = runs(args)
-    reports, parts = {}, []
+    reports, parts, kernels = {}, [], {}
     for name, (path, seconds, load) in done.items():
         with open(path, encoding="utf-8") as f:
             report = json.load(f)
         reports[name] = report["dynamics"]["rows"]
+        kernels[name] = blas(report)
         parts.append(part(name, report, seconds, load))
         print(parts[-1], "\n", flush=True)
     figure_rows = {name: reports[name] for name in SCENES}
@@ -268,8 +277,10 @@ def main():
     total = sum(seconds for _, seconds, _ in done.values())
     flags = (" --level2" if "plate_pulse_smooth_level2" in done else "") + (" --large" if LARGE in done else "")
     text = (f"Reproduce: `{COMMAND}{flags}` ({total:.0f} s of runs; figure `{path}`: the long-window error against "
-            f"the cost per simulated time, every model and level, both scenes). Timings on a shared 2-core machine "
-            f"(one BLAS thread), measured {time.strftime('%Y-%m-%d')}; they vary with its load.\n\n" + "\n\n".join(parts))
+            f"the cost per simulated time, every model and level, both scenes). Timings on a shared 2-core machine, "
+            f"measured {time.strftime('%Y-%m-%d')}; they vary with its load. The dense products ran on "
+            + "; ".join(f"{name}: {kernel}" for name, kernel in kernels.items()) + " (report.json environment.blas)."
+            + "\n\n" + "\n\n".join(parts))
     if not args.no_write:
         write_section(DOC, "dynamics-scene-pair", text)
 
