@@ -234,8 +234,8 @@ def runs(args) -> dict:
 
 
 def blas(report: dict) -> str:
-    """numpy's BLAS in a run's report (the dense products of the coarse models): library, kernel, threads."""
-    for entry in report.get("environment", {}).get("blas", []):
+    """numpy's BLAS in a run's report.json (versions.blas; the coarse models' dense products run on it)."""
+    for entry in report.get("versions", {}).get("blas", []):
         if "numpy" in (entry.get("library") or ""):
             return f"OpenBLAS {entry['version']} {entry['architecture']} kernel, {entry['threads']} threads"
     return "BLAS not recorded"
@@ -279,7 +279,7 @@ def main():
     text = (f"Reproduce: `{COMMAND}{flags}` ({total:.0f} s of runs; figure `{path}`: the long-window error against "
             f"the cost per simulated time, every model and level, both scenes). Timings on a shared 2-core machine, "
             f"measured {time.strftime('%Y-%m-%d')}; they vary with its load. The dense products ran on "
-            + "; ".join(f"{name}: {kernel}" for name, kernel in kernels.items()) + " (report.json environment.blas)."
+            + "; ".join(f"{name}: {kernel}" for name, kernel in kernels.items()) + " (report.json versions.blas)."
             + "\n\n" + "\n\n".join(parts))
     if not args.no_write:
         write_section(DOC, "dynamics-scene-pair", text)
