@@ -40,6 +40,7 @@ import types  # noqa: E402
 import numpy as np  # noqa: E402
 
 from _docs import write_section  # noqa: E402  (benchmarks/_docs.py)
+from _scenes import context_before  # noqa: E402  (benchmarks/_scenes.py)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "dynamics.md"
@@ -67,22 +68,13 @@ def cases(path, times: np.ndarray) -> list:
     """The cutoff.Case of each coarse level of the scene at `path` over the run's `times`: the model,
     assembly and hierarchy stages only (no dynamics), the floating block's K_ff and M_f on level 0's
     free DOFs."""
-    from petsc4py import PETSc
-
-    from peri_cg.app import pipeline, scene
+    from peri_cg.app import scene
     from peri_cg.app.stages import dynamics as stage
     from peri_cg.app.stages.dynamics_files import level0_dofs
     from peri_cg.dynamics import cutoff
 
-    sc = scene.load(str(path))
     with tempfile.TemporaryDirectory() as out:
-        runner = pipeline.Runner(sc, out, PETSc.COMM_WORLD)
-        runner.context.write_dir = out
-        for step in runner.plan.steps:
-            if step.name == "dynamics":
-                break
-            runner.step(step)
-        context = runner.context
+        context = context_before(scene.load(str(path)), "dynamics", out)
         system, free, load = stage.level0_system(context)
         hierarchy, found = context.hierarchy, []
         levels = sorted({m for spec in context.plan.dynamics["models"] for m in spec["levels"]})

@@ -34,6 +34,8 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from _scenes import context_before  # noqa: E402  (benchmarks/_scenes.py)
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SCENE = ROOT / "data" / "scenes" / "plate_pulse_smooth.toml"
 END, SHORT = 1.6e-3, 8e-4
@@ -41,19 +43,11 @@ END, SHORT = 1.6e-3, 8e-4
 
 def context(text: str):
     """The scene's model, assembly and hierarchy (no dynamics stage), from the TOML `text`."""
-    from petsc4py import PETSc
-
-    from peri_cg.app import pipeline, scene
+    from peri_cg.app import scene
 
     path = pathlib.Path(tempfile.mkdtemp()) / "scene.toml"
     path.write_text(text)
-    runner = pipeline.Runner(scene.load(str(path)), str(path.parent / "out"), PETSc.COMM_WORLD)
-    runner.context.write_dir = str(path.parent / "out")
-    for step in runner.plan.steps:
-        if step.name == "dynamics":
-            break
-        runner.step(step)
-    return runner.context
+    return context_before(scene.load(str(path)), "dynamics", str(path.parent / "out"))
 
 
 class Bench:

@@ -264,3 +264,17 @@ def random_strain(rng, dim: int) -> np.ndarray:
     a = rng.standard_normal((dim, dim))
     return 0.5 * (a + a.T)
 
+
+
+def bar_scene(name: str, spacing: float, grip: float, levels: int, dynamics: dict, **body) -> dict:
+    """A scene (as parsed TOML) of a unit 1D bond-based bar (E = rho = 1) clamped on its left `grip`,
+    a region `right` of the same width at its other end, `levels` coarsening levels and the
+    [dynamics] table `dynamics`; `body` adds keys to [body] (e.g. area)."""
+    return {"scene": {"name": name, "dimension": 1},
+            "body": {"kind": "grid", "extent": [1.0], "spacing": spacing, **body},
+            "horizon": {"factor": 3.015},
+            "material": [{"name": "m", "law": "bond_based", "youngs_modulus": 1.0, "density": 1.0}],
+            "region": [{"name": "left", "box": [[0.0], [grip]]}, {"name": "right", "box": [[1.0 - grip], [1.0]]}],
+            "boundary": [{"region": "left", "displacement": [0.0]}],
+            "coarsening": {"levels": levels},
+            "dynamics": dynamics}

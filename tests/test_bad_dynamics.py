@@ -12,23 +12,16 @@ import json
 import re
 
 import pytest
+from conftest import bar_scene
 from test_bad_inputs import fresh_logging, run_cli, then, write_scene  # noqa: F401  (fresh_logging: autouse)
 
 pytestmark = pytest.mark.petsc
 
 PULSE = {"region": "right", "direction": [1.0], "function": "pulse", "amplitude": 1.0, "centre": 0.3,
          "width": 0.05}
-BASE = {
-    "scene": {"name": "bad_dynamics", "dimension": 1},
-    "body": {"kind": "grid", "extent": [1.0], "spacing": 0.04},
-    "horizon": {"factor": 3.015},
-    "material": [{"name": "m", "law": "bond_based", "youngs_modulus": 1.0, "density": 1.0}],
-    "region": [{"name": "left", "box": [[0.0], [0.09]]}, {"name": "right", "box": [[0.91], [1.0]]}],
-    "boundary": [{"region": "left", "displacement": [0.0]}],
-    "coarsening": {"levels": 1},
-    "dynamics": {"integrator": "central_difference", "steps": 40, "passivity_steps": 40, "load": [PULSE],
-                 "model": [{"approximation": "exact"}]},
-}
+BASE = bar_scene("bad_dynamics", 0.04, 0.09, 1, {"integrator": "central_difference", "steps": 40,
+                                                 "passivity_steps": 40, "load": [PULSE],
+                                                 "model": [{"approximation": "exact"}]})
 
 
 def dyn(**changes):

@@ -13,30 +13,21 @@ import re
 import xml.etree.ElementTree as ET
 
 import pytest
+from conftest import bar_scene
 
 from peri_cg.app import pipeline, plot, scene
 
 pytestmark = pytest.mark.petsc
 
-BAR = {
-    "scene": {"name": "outputs_bar", "dimension": 1},
-    "body": {"kind": "grid", "extent": [1.0], "spacing": 0.04, "area": 1.0e-4},
-    "horizon": {"factor": 3.015},
-    "material": [{"name": "m", "law": "bond_based", "youngs_modulus": 1.0, "density": 1.0}],
-    "region": [{"name": "left", "box": [[0.0], [0.09]]}, {"name": "right", "box": [[0.91], [1.0]]}],
-    "boundary": [{"region": "left", "displacement": [0.0]}],
-    "coarsening": {"levels": 2},
-    "dynamics": {"integrator": "central_difference", "steps": 60, "passivity_steps": 40,
-                 "history_nodes": [[0.96], [0.52]],
-                 "load": [{"region": "right", "direction": [1.0], "function": "pulse", "amplitude": 1.0,
-                           "centre": 0.3, "width": 0.05}],
-                 "model": [{"approximation": "exact", "levels": [1, 2]},
-                           {"approximation": "guyan", "levels": [1, 2]},
-                           {"approximation": "damped_bath", "parameter": 1.0, "levels": [1]},
-                           {"approximation": "craig_bampton", "parameter": 2, "by": "participation",
-                            "levels": [1]}]},
-    "outputs": {"error_vs_runtime": True},
-}
+BAR = dict(bar_scene("outputs_bar", 0.04, 0.09, 2, {
+    "integrator": "central_difference", "steps": 60, "passivity_steps": 40, "history_nodes": [[0.96], [0.52]],
+    "load": [{"region": "right", "direction": [1.0], "function": "pulse", "amplitude": 1.0, "centre": 0.3,
+              "width": 0.05}],
+    "model": [{"approximation": "exact", "levels": [1, 2]},
+              {"approximation": "guyan", "levels": [1, 2]},
+              {"approximation": "damped_bath", "parameter": 1.0, "levels": [1]},
+              {"approximation": "craig_bampton", "parameter": 2, "by": "participation", "levels": [1]}]},
+    area=1.0e-4), outputs={"error_vs_runtime": True})
 
 
 def heat_bar() -> dict:

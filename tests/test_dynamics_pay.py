@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg as la
+from conftest import bar_scene
 
 import peri_cg as pc
 from peri_cg import coarsening as cg
@@ -183,20 +184,14 @@ def test_a_shared_decomposition_is_charged_once(tmp_path, PETSc):
     from peri_cg.app import pipeline, scene
     from peri_cg.app.stages import dynamics as stage
 
-    data = {"scene": {"name": "pay", "dimension": 1},
-            "body": {"kind": "grid", "extent": [1.0], "spacing": 0.01},
-            "horizon": {"factor": 3.015},
-            "material": [{"name": "m", "law": "bond_based", "youngs_modulus": 1.0, "density": 1.0}],
-            "region": [{"name": "left", "box": [[0.0], [0.03]]}, {"name": "right", "box": [[0.97], [1.0]]}],
-            "boundary": [{"region": "left", "displacement": [0.0]}],
-            "coarsening": {"levels": 2},
-            "dynamics": {"integrator": "central_difference", "end_time": 1.0, "passivity_steps": 200,
-                         "load": [{"region": "right", "direction": [1.0], "function": "pulse", "amplitude": 1.0,
-                                   "centre": 0.2, "width": 0.03}],
-                         "model": [{"approximation": "exact", "levels": [1]},
-                                   {"approximation": "damped_bath", "parameter": 10.0, "levels": [1]},
-                                   {"approximation": "craig_bampton", "parameter": 8, "levels": [1]},
-                                   {"approximation": "guyan", "mass": "lumped", "levels": [1, 2]}]}}
+    data = bar_scene("pay", 0.01, 0.03, 2, {
+        "integrator": "central_difference", "end_time": 1.0, "passivity_steps": 200,
+        "load": [{"region": "right", "direction": [1.0], "function": "pulse", "amplitude": 1.0, "centre": 0.2,
+                  "width": 0.03}],
+        "model": [{"approximation": "exact", "levels": [1]},
+                  {"approximation": "damped_bath", "parameter": 10.0, "levels": [1]},
+                  {"approximation": "craig_bampton", "parameter": 8, "levels": [1]},
+                  {"approximation": "guyan", "mass": "lumped", "levels": [1, 2]}]})
     written = []
     original = stage.write_outputs
     stage.write_outputs = lambda *a, **k: written.append(a)

@@ -10,6 +10,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 import scipy.linalg as la
+from conftest import bar_scene
 
 from peri_cg.app import pipeline, scene
 from peri_cg.app.scene import SceneError
@@ -81,16 +82,10 @@ def test_each_level_says_which_case_the_load_is_in(bar_run):
 
 
 def small_bar(**dynamics) -> dict:
-    data = {"scene": {"name": "small_bar", "dimension": 1},
-            "body": {"kind": "grid", "extent": [1.0], "spacing": 0.02},
-            "horizon": {"factor": 3.015},
-            "material": [{"name": "m", "law": "bond_based", "youngs_modulus": 1.0, "density": 1.0}],
-            "region": [{"name": "left", "box": [[0.0], [0.06]]}, {"name": "right", "box": [[0.94], [1.0]]}],
-            "boundary": [{"region": "left", "displacement": [0.0]}],
-            "coarsening": {"levels": 1},
-            "dynamics": {"integrator": "central_difference", "steps": 300,
-                         "load": [{"region": "right", "direction": [1.0], "function": "pulse", "amplitude": 1.0,
-                                   "centre": 0.2, "width": 0.03}]}}
+    data = bar_scene("small_bar", 0.02, 0.06, 1, {
+        "integrator": "central_difference", "steps": 300,
+        "load": [{"region": "right", "direction": [1.0], "function": "pulse", "amplitude": 1.0, "centre": 0.2,
+                  "width": 0.03}]})
     data["dynamics"].update(dynamics)
     return data
 

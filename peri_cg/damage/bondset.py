@@ -160,12 +160,12 @@ class BondSet:
         values, vectors = np.linalg.eigh(block)
         top = values[:, -1:]
         null = values <= tolerance * top
-        for j, i in enumerate(nodes.tolist()):
-            loose.pop(i, None)
-            if null[j].any() and top[j, 0] > 0:
-                Z = vectors[j][:, null[j]]                      # (d, r) null directions of node i
-                _, _, pivots = scipy.linalg.qr(Z.T, pivoting=True)
-                loose[i] = [int(a) for a in pivots[:Z.shape[1]]]
+        for i in set(loose).intersection(nodes.tolist()):
+            del loose[i]
+        for j in np.flatnonzero(null.any(axis=1) & (top[:, 0] > 0)):
+            Z = vectors[j][:, null[j]]                          # (d, r) null directions of node nodes[j]
+            _, _, pivots = scipy.linalg.qr(Z.T, pivoting=True)
+            loose[int(nodes[j])] = [int(a) for a in pivots[:Z.shape[1]]]
 
     def damage(self) -> np.ndarray:
         """Per node: the fraction of its bonds (those of the scene, after its cracks) now broken."""

@@ -101,12 +101,10 @@ class LowRank(qs.Level0):
     def K(self, value):
         self._K = value
 
-    def level(self, labels=None):
-        """Level 0 for the problem's constraints and loads (which read no entry of K): on K_0's pattern."""
-        from peri_cg.coarsening.hierarchy import Level
-
-        body = self.bondset.body
-        return Level(0, np.arange(body.n_nodes), body.volumes.copy(), self.K0, self.bondset.dof, pieces=labels)
+    def level(self, labels=None, K=None):
+        """Level 0 for the problem's constraints and loads (which read no entry of K): on K_0, so that
+        asking for them forms no damaged K^0."""
+        return super().level(labels, self.K0 if K is None else K)
 
     # --- the protocol of quasistatic.run --------------------------------------------------------
     def update(self, change: BondChange) -> None:

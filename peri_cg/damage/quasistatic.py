@@ -70,12 +70,13 @@ class Level0:
     def update(self, change: BondChange) -> None:
         self.K = self.bondset.stiffness()
 
-    def level(self, labels=None):
-        """Level 0 with the current K^0 (and the pieces `labels`, when given)."""
+    def level(self, labels=None, K=None):
+        """Level 0 with the current K^0, or `K` (and the pieces `labels`, when given)."""
         from peri_cg.coarsening.hierarchy import Level
 
         body = self.bondset.body
-        return Level(0, np.arange(body.n_nodes), body.volumes.copy(), self.K, self.bondset.dof, pieces=labels)
+        return Level(0, np.arange(body.n_nodes), body.volumes.copy(), self.K if K is None else K, self.bondset.dof,
+                     pieces=labels)
 
     def _solve(self, problem, labels):
         from peri_cg.solvers.problem import solve

@@ -56,6 +56,27 @@ def remapped(scene, rules: tuple[Remap, ...]):
         raise scene.error(getattr(error, "field", None) or rule.field, f"{error}{rule.hint}") from None
 
 
+def level_error(scene, error, field: str, fix: str):
+    """The node selection's "the body gives at most N levels" (field coarsening.levels) as an error of
+    `field`, the key that asked for the level, ending with `fix`; any other error as it is."""
+    if getattr(error, "field", None) != "coarsening.levels":
+        return error
+    return scene.error(field, str(error).replace("; ask for fewer levels", f"; {fix}"))
+
+
+def check_level(scene, model, m: int, keep, labels, field: str, fix: str) -> None:
+    """Level m of the node selection alone (no operator), with the nodes `keep` retained: what a stage
+    that coarsens on its own checks before it runs (`check` and `run` alike); too deep a level is
+    `level_error`'s error of `field`."""
+    from peri_cg.coarsening.selection import level_nodes
+    from peri_cg.errors import InputError
+
+    try:
+        level_nodes(model.body, m, keep, labels, model.dof)
+    except InputError as error:
+        raise level_error(scene, error, field, fix) from None
+
+
 @dataclasses.dataclass(frozen=True)
 class Stage:
     name: str

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from peri_cg.app.stages import base
 from peri_cg.app.stages.base import Context, Remap, Stage
 from peri_cg.errors import InputError
 
@@ -113,24 +114,15 @@ def coarse_keep(settings: dict, model) -> np.ndarray:
     return np.unique(np.concatenate(keep).astype(np.int64))
 
 
-def level_error(scene, error: InputError):
-    """The selection's "at most N levels" as an error of damage.level (else the error itself)."""
-    if getattr(error, "field", None) != "coarsening.levels":
-        return error
-    return scene.error("damage.level", str(error).replace("; ask for fewer levels", "; use a lower damage.level"))
+LEVEL_FIX = "use a lower damage.level"
 
 
 def check_level(scene, plan, model, labels: np.ndarray) -> None:
     """`check`'s test of the coarse solver's level against the body (the node selection alone)."""
-    from peri_cg.coarsening.selection import level_nodes
-
     settings = plan.damage
-    if not settings or settings["solver"] != "coarse":
-        return
-    try:
-        level_nodes(model.body, settings.get("level", 2), coarse_keep(settings, model), labels, model.dof, "keep")
-    except InputError as error:
-        raise level_error(scene, error) from None
+    if settings and settings["solver"] == "coarse":
+        base.check_level(scene, model, settings.get("level", 2), coarse_keep(settings, model), labels,
+                         "damage.level", LEVEL_FIX)
 
 
 def make_solver(context: Context, settings: dict, bondset, s0: np.ndarray):
@@ -152,7 +144,7 @@ def make_solver(context: Context, settings: dict, bondset, s0: np.ndarray):
                            radius=settings.get("radius"), fraction=settings.get("fraction", 0.5),
                            keep=coarse_keep(settings, model))
     except InputError as error:
-        raise level_error(context.scene, error) from None
+        raise base.level_error(context.scene, error, "damage.level", LEVEL_FIX) from None
 
 
 def solver_record(solver) -> dict:

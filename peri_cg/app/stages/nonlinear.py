@@ -28,6 +28,7 @@ import contextlib
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from peri_cg.app.stages import base
 from peri_cg.app.stages.base import Context, Remap, Stage
 from peri_cg.errors import InputError, NumericalError
 
@@ -75,27 +76,21 @@ def read(scene) -> dict | None:
     return dict(settings, levels=[0] + sorted(m for m in levels if m > 0), given_levels=list(levels))
 
 
-def level_error(scene, settings: dict, m: int, error: InputError):
-    """The selection's "at most N levels" as an error of nonlinear.levels[j] (else the error itself)."""
-    if getattr(error, "field", None) != "coarsening.levels":
-        return error
-    field = f"nonlinear.levels[{settings['given_levels'].index(m)}]"
-    return scene.error(field, str(error).replace("; ask for fewer levels", f"; use a lower level in {field}"))
+def level_field(settings: dict, m: int) -> tuple[str, str]:
+    """(field, fix) of Newton level m's errors: the entry of nonlinear.levels that asked for it (level 0,
+    run first whether asked or not: the section's levels)."""
+    given = settings["given_levels"]
+    field = f"nonlinear.levels[{given.index(m)}]" if m in given else "nonlinear.levels"
+    return field, f"use a lower level in {field}"
 
 
 def check_level(scene, plan, model, labels: np.ndarray) -> None:
     """`check`'s and the run's test of the deepest Newton level against the body (the node selection
     alone, with the problem's nodes kept, as solvers/newton.py coarsens)."""
-    from peri_cg.coarsening.selection import level_nodes
-
     settings = getattr(plan, "nonlinear", None)
-    if not settings or max(settings["levels"]) == 0:
-        return
-    deepest = max(settings["levels"])
-    try:
-        level_nodes(model.body, deepest, model.problem.nodes_to_keep(), labels, model.dof)
-    except InputError as error:
-        raise level_error(scene, settings, deepest, error) from None
+    if settings and max(settings["levels"]) > 0:
+        deepest = max(settings["levels"])
+        base.check_level(scene, model, deepest, model.problem.nodes_to_keep(), labels, *level_field(settings, deepest))
 
 
 def level_dofs(model, m: int) -> int:
@@ -155,7 +150,7 @@ def run_nonlinear(context: Context) -> None:
                                 line_search=settings["line_search"], levels=m, mixing=model.mixing,
                                 prefix=f"nonlinear{m}_")
         except InputError as error:
-            raise level_error(scene, settings, m, error) from None
+            raise base.level_error(scene, error, *level_field(settings, m)) from None
         results[m] = result
         rows.append(level_record(result, m, dofs, results[0] if m > 0 else None))
         if not result.complete:
